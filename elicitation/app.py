@@ -20,26 +20,34 @@ Researcher pages, behind the start-up token (``?token=`` or ``Authorization: Bea
     GET  /summary                   answers per condition (HTML); /api/summary (JSON)
     GET  /export/<condition>.npz    that condition's PreferenceDataset
 
-Refusals: 400 malformed body or a choice outside the four, 403 forged participant id / missing
-token / check not passed, 404 unknown pair, 409 second answer to a pair, 413 body over
-``max_content_length``. A refused request stores nothing.
+Refusals: 400 malformed body (not JSON, nested too deep, unknown fields), a choice outside the four
+or a ``Host`` not in ``allowed_hosts``; 403 forged participant id / missing token / check not passed /
+a state-changing request from a foreign ``Origin`` or ``Referer``; 404 unknown pair; 409 second answer
+to a pair or an answer out of order; 413 body over ``max_content_length``; 415 a JSON endpoint called
+without ``Content-Type: application/json``; 429 too many new participants (with ``Retry-After``). A
+refused request stores nothing.
 """
 
 from __future__ import annotations
 
 import hmac
 import os
+import re
 import sqlite3
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from types import TracebackType
 from typing import Any
+from urllib.parse import quote, urlsplit
 
 from flask import Flask, Response, abort, g, jsonify, redirect, render_template, request, url_for
 from markupsafe import Markup
 from werkzeug.exceptions import HTTPException
 
 from elicitation import store
+from elicitation.bounded_json import loads_bounded
 from elicitation.check import QUESTIONS, grade
 from elicitation.conditions import (
     CHOICE_LABELS,
@@ -50,12 +58,64 @@ from elicitation.conditions import (
     money,
     plain_money,
 )
+from elicitation.links import ExportLinks
 from elicitation.pairs import PairPool
+from elicitation.ratelimit import RateLimiter, retry_after_header
 from elicitation.store import Refused
 from elicitation.svg import board_svg, legend_icon
 
 DEFAULT_MAX_CONTENT_LENGTH = 16 * 1024
 """Largest accepted request body (bytes); larger ones get 413."""
+MAX_JSON_DEPTH = 8
+"""Deepest nesting accepted in a JSON body (the API's bodies are flat objects: depth 1)."""
+LOOPBACK_HOSTS: tuple[str, ...] = ("localhost", "127.0.0.1", "[::1]")
+"""The default ``allowed_hosts``: the names of this machine's loopback interface."""
+DEFAULT_PARTICIPANTS_PER_MINUTE = 120
+"""New participants per minute, all clients together (also the burst size)."""
+DEFAULT_PARTICIPANTS_PER_MINUTE_PER_CLIENT = 20
+"""New participants per minute from one client address (also the burst size)."""
+COMPLETION_CODE_PLACEHOLDER = "{completion_code}"
+"""Written in ``completion_url``, replaced by the participant's completion code."""
+_COMPLETION_CODE = re.compile(r"[A-Za-z0-9_-]{1,64}")
+PLATFORM_FIELDS = {
+    "external_id": ("external_id", "PROLIFIC_PID"),
+    "external_study_id": ("external_study_id", "STUDY_ID"),
+    "external_session_id": ("external_session_id", "SESSION_ID"),
+}
+"""Participant fields recorded from the study link: field -> (its name, Prolific's query parameter)."""
+
+
+def check_completion(code: str | None, url: str | None) -> None:
+    """Raise ``ValueError`` unless ``code`` is 1–64 letters, digits, ``_`` or ``-`` and ``url`` an
+    absolute ``https://`` (or ``http://``) URL of printable characters."""
+    if code is not None and not _COMPLETION_CODE.fullmatch(code):
+        raise ValueError(
+            f"completion code: expected 1-64 letters, digits, '_' or '-' (as a platform gives it), got {code!r}"
+        )
+    if url is not None:
+        parts = urlsplit(url)
+        if (
+            parts.scheme not in ("https", "http")
+            or not parts.netloc
+            or len(url) > 2000
+            or not url.isprintable()
+            or any(c.isspace() for c in url)
+        ):
+            raise ValueError(
+                "completion URL: expected an absolute https:// URL without spaces (at most 2000 characters), "
+                f"e.g. https://app.prolific.com/submissions/complete?cc=CODE; got {url[:80]!r}"
+            )
+
+
+class StudyFlask(Flask):
+    """Flask whose error log redacts participant ids and query values from the request path."""
+
+    def log_exception(
+        self, exc_info: tuple[type, BaseException, TracebackType] | tuple[None, None, None]
+    ) -> None:
+        from elicitation.server import redact
+
+        self.logger.error("Exception on %s [%s]", redact(request.path), request.method, exc_info=exc_info)
 
 
 @dataclass(frozen=True)
@@ -70,6 +130,10 @@ class Study:
     seed: int
     comprehension_check: bool
     counterbalance: bool
+    completion_code: str | None = None
+    """One code for everyone (a platform's study code); ``None``: a random code per participant."""
+    completion_url: str | None = None
+    """Where the end page sends the participant (``{completion_code}`` in it is filled in)."""
 
 
 def create_app(
@@ -84,6 +148,11 @@ def create_app(
     counterbalance: bool = True,
     max_content_length: int = DEFAULT_MAX_CONTENT_LENGTH,
     pairs_source: str = "sampler",
+    allowed_hosts: Sequence[str] | None = LOOPBACK_HOSTS,
+    participants_per_minute: int = DEFAULT_PARTICIPANTS_PER_MINUTE,
+    participants_per_minute_per_client: int = DEFAULT_PARTICIPANTS_PER_MINUTE_PER_CLIENT,
+    completion_code: str | None = None,
+    completion_url: str | None = None,
 ) -> Flask:
     """Build the app and create (or reopen) the study database.
 
@@ -99,6 +168,17 @@ def create_app(
         counterbalance: show each pair's segments in random left/right order.
         max_content_length: largest request body in bytes.
         pairs_source: where the pool came from (stored in the database config).
+        allowed_hosts: host names the ``Host`` header may name (port ignored; ``.example.org`` also
+            allows its subdomains); others get 400. ``None`` allows any (only behind a proxy that
+            checks it).
+        participants_per_minute: new participants per minute from all clients (token bucket of that
+            size; 0 = no limit); beyond it 429 with ``Retry-After``.
+        participants_per_minute_per_client: the same per client address.
+        completion_code: the code shown at the end to everyone (e.g. the platform's study completion
+            code); default a random code per participant, stored with them.
+        completion_url: where the end page sends the participant, e.g.
+            ``https://app.prolific.com/submissions/complete?cc=CODE`` (``{completion_code}`` in it is
+            replaced by the participant's code).
     """
     conds = check_conditions(conditions)
     if not isinstance(token, str) or len(token) < 16:
@@ -107,6 +187,12 @@ def create_app(
         raise ValueError(f"n_pairs: expected 1..{len(pairs)} (the pool's size), got {n_pairs}")
     if max_content_length < 1024:
         raise ValueError(f"max_content_length: expected at least 1024 bytes, got {max_content_length}")
+    check_completion(completion_code, completion_url)
+    if allowed_hosts is not None:
+        allowed_hosts = tuple(allowed_hosts)
+        if not allowed_hosts or not all(isinstance(h, str) and h for h in allowed_hosts):
+            raise ValueError(f"allowed_hosts: expected host names (or None for any), got {allowed_hosts!r}")
+    limiter = RateLimiter(participants_per_minute, participants_per_minute_per_client)
     config = {
         "board": pairs.board.to_strings(),
         "board_name": pairs.board.name,
@@ -118,19 +204,38 @@ def create_app(
         "seed": seed,
         "comprehension_check": comprehension_check,
         "counterbalance": counterbalance,
+        "completion_code": completion_code,
+        "completion_url": completion_url,
     }
     store.init_study(db_path, config, pairs.first, pairs.second)
     # One idle connection held for the app's lifetime: without it SQLite checkpoints and resets the WAL
     # each time the last per-request connection closes (an fsync per request).
     keeper = store.connect(db_path)
     store.read_config(keeper)
-    study = Study(Path(db_path), pairs, conds, token, n_pairs, seed, comprehension_check, counterbalance)
+    study = Study(
+        Path(db_path),
+        pairs,
+        conds,
+        token,
+        n_pairs,
+        seed,
+        comprehension_check,
+        counterbalance,
+        completion_code,
+        completion_url,
+    )
 
-    app = Flask(__name__)
-    app.config.update(MAX_CONTENT_LENGTH=max_content_length, MAX_FORM_MEMORY_SIZE=max_content_length)
+    app = StudyFlask(__name__)
+    app.config.update(
+        MAX_CONTENT_LENGTH=max_content_length,
+        MAX_FORM_MEMORY_SIZE=max_content_length,
+    )
     app.json.sort_keys = False  # type: ignore[attr-defined]
     app.extensions["elicitation"] = study
     app.extensions["elicitation_keeper"] = keeper
+    app.extensions["elicitation_limiter"] = limiter
+    app.extensions["elicitation_hosts"] = allowed_hosts
+    app.extensions["elicitation_links"] = ExportLinks(token)
     _register(app)
     return app
 
@@ -154,28 +259,142 @@ def _wants_json() -> bool:
     return request.path.startswith("/api/")
 
 
-def _error(status: int, message: str) -> tuple[Response | str, int]:
+def _error(status: int, message: str, headers: dict[str, str] | None = None) -> Response:
     if _wants_json():
-        return jsonify(error=message, status=status), status
-    return render_template("error.html", status=status, message=message), status
+        resp = jsonify(error=message, status=status)
+    else:
+        resp = Response(render_template("error.html", status=status, message=message), mimetype="text/html")
+    resp.status_code = status
+    resp.headers.update(headers or {})
+    return resp
 
 
-def _json_body() -> dict[str, Any]:
-    """The request body as a JSON object, or 400."""
-    data = request.get_json(force=True, silent=True)
+def _json_body(*, empty_ok: bool = False) -> dict[str, Any]:
+    """The request body as a JSON object (size and nesting bounded before parsing), or 415/400."""
+    if request.mimetype != "application/json":
+        raise Refused(415, "send the body as JSON with the header Content-Type: application/json")
+    raw = request.get_data(cache=True)
+    if empty_ok and not raw.strip():
+        return {}
+    try:
+        data = loads_bounded(
+            raw, max_depth=MAX_JSON_DEPTH, max_bytes=int(_app().config["MAX_CONTENT_LENGTH"])
+        )
+    except ValueError as e:
+        raise Refused(400, f"the body must be a JSON object: {e}") from None
     if not isinstance(data, dict):
-        raise Refused(400, "the body must be a JSON object")
+        raise Refused(400, f"the body must be a JSON object, got a JSON {type(data).__name__}")
     return data
 
 
-def _check_researcher() -> None:
-    """403 unless the request carries the start-up token."""
+def _app() -> Flask:
+    from flask import current_app
+
+    return current_app  # type: ignore[return-value]
+
+
+def _has_researcher_token() -> bool:
     given = request.args.get("token", "")
     auth = request.headers.get("Authorization", "")
     if auth.startswith("Bearer "):
         given = auth[len("Bearer ") :]
-    if not given or not hmac.compare_digest(given.encode(), _study().token.encode()):
+    return bool(given) and hmac.compare_digest(given.encode(), _study().token.encode())
+
+
+def _check_researcher() -> None:
+    """403 unless the request carries the start-up token."""
+    if not _has_researcher_token():
         raise Refused(403, "this page needs the researcher token given when the server started")
+
+
+def _links() -> ExportLinks:
+    return _app().extensions["elicitation_links"]  # type: ignore[no-any-return]
+
+
+def _export_link(links: ExportLinks, condition: str) -> str:
+    q = links.sign(condition)
+    return url_for("export", condition=condition, expires=q["expires"], sig=q["sig"])
+
+
+def _netloc(url: str) -> str | None:
+    """``host[:port]`` of an absolute http(s) URL, lower-case, default port dropped; else ``None``."""
+    try:
+        parts = urlsplit(url)
+        port = parts.port
+    except ValueError:
+        return None
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        return None
+    host = parts.hostname.lower()
+    if ":" in host:
+        host = f"[{host}]"
+    default = 443 if parts.scheme == "https" else 80
+    return host if port in (None, default) else f"{host}:{port}"
+
+
+_HOST = re.compile(r"(\[[0-9a-fA-F:.]+\]|[A-Za-z0-9.-]+)(?::[0-9]{1,5})?")
+
+
+def host_allowed(host_header: str, allowed: Sequence[str]) -> bool:
+    """Whether a ``Host`` header (``name[:port]``, IPv6 in brackets) names one of ``allowed`` (port
+    ignored, case-insensitive; ``.example.org`` also matches its subdomains)."""
+    m = _HOST.fullmatch(host_header)
+    if m is None:
+        return False
+    name = m.group(1).lower()
+    for ref in (a.lower() for a in allowed):
+        if name == ref or (ref.startswith(".") and (name == ref[1:] or name.endswith(ref))):
+            return True
+    return False
+
+
+def _check_host() -> None:
+    allowed = _app().extensions["elicitation_hosts"]
+    if allowed is not None and not host_allowed(request.headers.get("Host", ""), allowed):
+        raise Refused(400, "the Host header names a host this server does not serve (see --allowed-host)")
+
+
+def _check_same_origin() -> None:
+    """403 for a state-changing request that a foreign page made the browser send.
+
+    Browsers send ``Origin`` with every POST (and ``Referer`` under this app's ``same-origin``
+    referrer policy); either, when present, must name this server (the request's ``Host``). ``Origin:
+    null`` (sandboxed frames, privacy redirects) is refused. Scripts and command-line clients send
+    neither and are not a cross-site threat.
+    """
+    host = request.host.lower()
+    if host.endswith(":80") or host.endswith(":443"):
+        host = host.rsplit(":", 1)[0]
+    for header in ("Origin", "Referer"):
+        value = request.headers.get(header)
+        if value is None:
+            continue
+        if _netloc(value) != host:
+            raise Refused(
+                403,
+                f"refused: this request comes from another site ({header}: {value[:100]}); "
+                "open the study from its own link",
+            )
+        return
+
+
+def _client_address() -> str:
+    return request.remote_addr or "-"
+
+
+def _check_rate_limit() -> None:
+    wait = _app().extensions["elicitation_limiter"].acquire(_client_address())
+    if wait is not None:
+        raise Refused(
+            429,
+            "too many new participants right now; please try again in a moment",
+            headers={"Retry-After": retry_after_header(wait)},
+        )
+
+
+def _completion_url(code: str) -> str | None:
+    url = _study().completion_url
+    return None if url is None else url.replace(COMPLETION_CODE_PLACEHOLDER, quote(code, safe=""))
 
 
 def _pair_view(pair_id: int, swapped: bool, condition: str) -> dict[str, Any]:
@@ -237,18 +456,24 @@ def _is_ascii_digits(text: str) -> bool:
     return text.isascii() and text.isdigit()
 
 
-def _external_id(value: object) -> str | None:
+def _external_id(value: object, name: str = "external_id") -> str | None:
     if value is None or value == "":
         return None
     if not isinstance(value, str) or len(value) > store.MAX_EXTERNAL_ID_CHARS or not value.isprintable():
         raise Refused(
-            400, f"external_id must be printable text of at most {store.MAX_EXTERNAL_ID_CHARS} characters"
+            400, f"{name} must be printable text of at most {store.MAX_EXTERNAL_ID_CHARS} characters"
         )
     return value
 
 
-def _new_participant(external_id: str | None) -> store.Participant:
+def _platform_ids(source: Any) -> dict[str, str | None]:
+    """The platform ids of a new participant from ``source`` (the start form or a JSON body)."""
+    return {field: _external_id(source.get(field), field) for field in PLATFORM_FIELDS}
+
+
+def _new_participant(ids: dict[str, str | None]) -> store.Participant:
     s = _study()
+    _check_rate_limit()
     return store.create_participant(
         _db(),
         conditions=s.conditions,
@@ -257,7 +482,8 @@ def _new_participant(external_id: str | None) -> store.Participant:
         seed=s.seed,
         counterbalance=s.counterbalance,
         check_required=s.comprehension_check,
-        external_id=external_id,
+        completion_code=s.completion_code,
+        **ids,
     )
 
 
@@ -284,17 +510,17 @@ def _register(app: Flask) -> None:
             db.close()
 
     @app.errorhandler(Refused)
-    def _refused(e: Refused) -> tuple[Response | str, int]:
-        return _error(e.status, e.message)
+    def _refused(e: Refused) -> Response:
+        return _error(e.status, e.message, e.headers)
 
     @app.errorhandler(sqlite3.OperationalError)
-    def _busy(e: sqlite3.OperationalError) -> tuple[Response | str, int]:
+    def _busy(e: sqlite3.OperationalError) -> Response:
         # e.g. "database is locked" after the busy timeout; the transaction was rolled back.
         app.logger.warning("database error: %s", e)
         return _error(503, "the study database is busy; nothing was stored, please try again")
 
     @app.errorhandler(HTTPException)
-    def _http(e: HTTPException) -> tuple[Response | str, int]:
+    def _http(e: HTTPException) -> Response:
         messages = {413: f"the request body is larger than {app.config['MAX_CONTENT_LENGTH']} bytes"}
         return _error(e.code or 500, messages.get(e.code or 0, e.description or e.name))
 
@@ -307,15 +533,21 @@ def _register(app: Flask) -> None:
         )
         resp.headers["X-Content-Type-Options"] = "nosniff"
         resp.headers["X-Frame-Options"] = "DENY"
-        resp.headers["Referrer-Policy"] = "no-referrer"  # participant links carry their token
+        # Links carry tokens: no Referer to other sites. Same-origin requests keep theirs, and so keep a
+        # real Origin on form posts (under "no-referrer" browsers send "Origin: null").
+        resp.headers["Referrer-Policy"] = "same-origin"
         if request.endpoint != "static":
             resp.headers["Cache-Control"] = "no-store"
         return resp
 
     @app.before_request
-    def _limit_chunked() -> None:
+    def _guard() -> None:
+        _check_host()
+        if request.method not in ("GET", "HEAD", "OPTIONS"):
+            _check_same_origin()
         # A body without Content-Length (chunked) is cut at MAX_CONTENT_LENGTH by werkzeug without an
         # error; read it here and answer 413 if anything is left, instead of parsing a truncated body.
+        # (waitress buffers chunked bodies and sets Content-Length itself; other servers may not.)
         if request.method == "POST" and request.content_length is None:
             request.get_data(cache=True, parse_form_data=True)
             request.stream.read(1)  # raises RequestEntityTooLarge if the limit was reached
@@ -326,14 +558,15 @@ def _register(app: Flask) -> None:
 
     @app.get("/")
     def index() -> str:
-        ext = request.args.get("external_id") or request.args.get("PROLIFIC_PID") or ""
-        if len(ext) > store.MAX_EXTERNAL_ID_CHARS or not ext.isprintable():
-            ext = ""
-        return render_template("index.html", external_id=ext, n_pairs=_study().n_pairs)
+        ids = {}
+        for field, (name, platform_name) in PLATFORM_FIELDS.items():
+            value = request.args.get(name) or request.args.get(platform_name) or ""
+            ids[field] = value if len(value) <= store.MAX_EXTERNAL_ID_CHARS and value.isprintable() else ""
+        return render_template("index.html", ids=ids, n_pairs=_study().n_pairs)
 
     @app.post("/start")
     def start() -> Response:
-        p = _new_participant(_external_id(request.form.get("external_id")))
+        p = _new_participant(_platform_ids(request.form))
         return redirect(url_for("instructions", token=p.token), code=303)  # type: ignore[return-value]
 
     @app.get("/p/<token>/instructions")
@@ -361,7 +594,9 @@ def _register(app: Flask) -> None:
         items = store.assignments(db, p)
         todo = [a for a in items if a.choice is None]
         if not todo:
-            return render_template("done.html", p=p, n=len(items))
+            return render_template(
+                "done.html", p=p, n=len(items), completion_url=_completion_url(p.completion_code)
+            )
         a = todo[0]
         return render_template(
             "pair.html",
@@ -407,8 +642,11 @@ def _register(app: Flask) -> None:
     # ------------------------------------------------------------------ JSON API
     @app.post("/api/participants")
     def api_new_participant() -> tuple[Response, int]:
-        body = _json_body() if request.get_data(cache=True).strip() else {}
-        p = _new_participant(_external_id(body.get("external_id")))
+        body = _json_body(empty_ok=True)
+        unknown = set(body) - set(PLATFORM_FIELDS)
+        if unknown:
+            raise Refused(400, f"unknown fields {sorted(unknown)}; expected {sorted(PLATFORM_FIELDS)}")
+        p = _new_participant(_platform_ids(body))
         return jsonify(_participant_state(p)), 201
 
     @app.get("/api/participants/<token>")
@@ -443,6 +681,7 @@ def _register(app: Flask) -> None:
     def summary() -> str:
         _check_researcher()
         s = _study()
+        links = _links()
         return render_template(
             "summary.html",
             counts=store.summary(_db()),
@@ -450,12 +689,19 @@ def _register(app: Flask) -> None:
             conditions=CONDITIONS,
             choices=[(c, CHOICE_LABELS[c]) for c in CHOICES],
             study=s,
-            token=request.args.get("token", ""),
+            export_links={c: _export_link(links, c) for c in CONDITIONS},
+            link_minutes=links.ttl_s // 60,
         )
 
     @app.get("/export/<condition>.npz")
     def export(condition: str) -> Response:
-        _check_researcher()
+        signed = _links().verify(condition, request.args.get("expires", ""), request.args.get("sig", ""))
+        if not signed and not _has_researcher_token():
+            raise Refused(
+                403,
+                "this download needs the researcher token, or a fresh link from the summary page "
+                "(links expire after a few minutes)",
+            )
         if condition not in CONDITIONS:
             abort(404)
         from elicitation.export import condition_dataset

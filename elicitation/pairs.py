@@ -159,11 +159,17 @@ class PairPool:
 
     @classmethod
     def from_dataset(cls, path: str | os.PathLike[str], board: Board | None = None) -> PairPool:
-        """The pairs of a :class:`rlhf.datasets.PreferenceDataset` file (its labels are ignored)."""
-        from rlhf.datasets import PreferenceDataset
+        """The pairs of a :class:`rlhf.datasets.PreferenceDataset` file (its labels are ignored).
 
-        ds = PreferenceDataset.load(path)
+        The file is treated as untrusted (:func:`elicitation.pairs_file.read_pair_segments`): anything
+        but a well-formed dataset of possible paths on ``board`` is one ``ValueError`` naming the file.
+        """
+        from elicitation.pairs_file import read_pair_segments
+
+        board = delivery_task() if board is None else board
+        mdp = compile_board(board)
+        first, second = read_pair_segments(path, mdp.n_states, mdp.n_actions)
         try:
-            return cls(delivery_task() if board is None else board, ds.first, ds.second)
+            return cls(board, first, second)
         except ValueError as e:
             raise ValueError(f"{Path(path)}: {e}") from None

@@ -6,7 +6,8 @@ Tables (see ``docs/elicitation.md``):
   ``schema_version``;
 * ``pairs`` — the pool of segment pairs, ``pair_id`` = the pool index, states and actions as JSON lists;
 * ``participants`` — one row per session: a random unforgeable ``token`` (what the participant's links
-  carry), the assigned ``condition``, the comprehension-check record and a completion code;
+  carry), the assigned ``condition``, the recruitment platform's ids (Prolific's PROLIFIC_PID,
+  STUDY_ID, SESSION_ID), the comprehension-check record and a completion code;
 * ``assignments`` — the ordered pairs each participant is shown and whether the two segments are
   swapped on screen (``swapped = 1``: the pool's *second* segment is drawn on the left);
 * ``answers`` — one row per answer: participant, pair, condition, choice, time; ``UNIQUE(participant_id,
@@ -34,7 +35,7 @@ from numpy.typing import NDArray
 from elicitation.conditions import CHOICES, CONDITIONS
 from rlhf.segments import Segments
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: participants.external_study_id, external_session_id
 BUSY_TIMEOUT_S = 30.0
 TOKEN_BYTES = 18  # 144 random bits; the token is 24 url-safe characters
 MAX_TOKEN_CHARS = 64
@@ -62,6 +63,8 @@ CREATE TABLE IF NOT EXISTS participants (
     condition       TEXT NOT NULL CHECK (condition IN ({_CONDITION_SQL})),
     created_at      TEXT NOT NULL,
     external_id     TEXT,
+    external_study_id   TEXT,
+    external_session_id TEXT,
     check_attempts  INTEGER NOT NULL DEFAULT 0,
     check_passed_at TEXT,
     completion_code TEXT NOT NULL
@@ -93,10 +96,11 @@ CREATE INDEX IF NOT EXISTS answers_by_condition ON answers(condition);
 class Refused(Exception):
     """A request the store will not carry out; ``status`` is the HTTP status to answer with."""
 
-    def __init__(self, status: int, message: str) -> None:
+    def __init__(self, status: int, message: str, *, headers: dict[str, str] | None = None) -> None:
         super().__init__(message)
         self.status = status
         self.message = message
+        self.headers = dict(headers or {})
 
 
 def now_iso() -> str:
@@ -165,6 +169,7 @@ def init_study(
         try:
             conn.execute("PRAGMA journal_mode = WAL")
             conn.executescript(SCHEMA)
+            _migrate(conn)
         except sqlite3.DatabaseError as e:
             raise ValueError(f"--db {path}: not a study database ({e})") from None
         rows = _segments_rows(first, second)
@@ -189,6 +194,17 @@ def init_study(
             return dict(config)
     finally:
         conn.close()
+
+
+def _migrate(conn: sqlite3.Connection) -> None:
+    """Bring a database of an earlier schema version up to :data:`SCHEMA_VERSION` (columns added only)."""
+    with transaction(conn):
+        columns = {r["name"] for r in conn.execute("PRAGMA table_info(participants)")}
+        for column in ("external_study_id", "external_session_id"):
+            if column not in columns:
+                conn.execute(f"ALTER TABLE participants ADD COLUMN {column} TEXT")
+        if conn.execute("SELECT 1 FROM study WHERE key = 'schema_version'").fetchone() is not None:
+            conn.execute("UPDATE study SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION),))
 
 
 def read_config(conn: sqlite3.Connection) -> dict[str, Any]:
@@ -271,8 +287,14 @@ def create_participant(
     counterbalance: bool,
     check_required: bool,
     external_id: str | None = None,
+    external_study_id: str | None = None,
+    external_session_id: str | None = None,
+    completion_code: str | None = None,
 ) -> Participant:
     """Insert a participant with a fresh random token and their assigned pairs, in one transaction.
+
+    ``completion_code`` is the code shown at the end (the platform's study code); ``None`` makes a
+    random 8-character one for this participant.
 
     The condition and pairs are a pure function of ``(seed, participant number)``, so a restarted
     server continues the same sequence: participants ``3k+1 … 3k+3`` get the conditions in an order
@@ -281,12 +303,21 @@ def create_participant(
     shown with its segments swapped on screen with probability 1/2 when ``counterbalance``.
     """
     token = secrets.token_urlsafe(TOKEN_BYTES)
-    code = secrets.token_hex(4).upper()
+    code = secrets.token_hex(4).upper() if completion_code is None else completion_code
     with transaction(conn):
         cur = conn.execute(
-            "INSERT INTO participants (token, condition, created_at, external_id, completion_code, "
-            "check_passed_at) VALUES (?, ?, ?, ?, ?, ?)",
-            (token, conditions[0], now_iso(), external_id, code, None if check_required else "not required"),
+            "INSERT INTO participants (token, condition, created_at, external_id, external_study_id, "
+            "external_session_id, completion_code, check_passed_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            (
+                token,
+                conditions[0],
+                now_iso(),
+                external_id,
+                external_study_id,
+                external_session_id,
+                code,
+                None if check_required else "not required",
+            ),
         )
         pid = int(cur.lastrowid or 0)
         k = len(conditions)
@@ -354,9 +385,13 @@ def record_answer(
 ) -> tuple[Participant, int]:
     """Validate and store one answer in one transaction; returns the participant and the answer's row id.
 
+    Pairs are answered in the order they are shown: the pair at position ``k`` is accepted only when
+    positions ``0 … k−1`` have answers.
+
     Raises:
         Refused: 400 bad choice / pair id / response time, 403 forged participant or check not passed,
-            404 pair unknown or not one of this participant's, 409 pair already answered.
+            404 pair unknown or not one of this participant's, 409 pair already answered or an earlier
+            pair still open.
     """
     if not isinstance(choice, str) or choice not in CHOICES:
         raise Refused(400, f"choice must be one of {', '.join(CHOICES)}")
@@ -376,11 +411,23 @@ def record_answer(
         if check_required and not participant.check_passed:
             raise Refused(403, "the comprehension check has not been passed yet")
         row = conn.execute(
-            "SELECT swapped FROM assignments WHERE participant_id = ? AND pair_id = ?",
+            "SELECT position, swapped FROM assignments WHERE participant_id = ? AND pair_id = ?",
             (participant.id, pair_id),
         ).fetchone()
         if row is None:
             raise Refused(404, f"pair {pair_id} is not one of this participant's pairs")
+        first_open = conn.execute(
+            "SELECT a.position, a.pair_id FROM assignments a LEFT JOIN answers x "
+            "ON x.participant_id = a.participant_id AND x.pair_id = a.pair_id "
+            "WHERE a.participant_id = ? AND x.id IS NULL ORDER BY a.position LIMIT 1",
+            (participant.id,),
+        ).fetchone()
+        if first_open is not None and first_open["position"] < row["position"]:
+            raise Refused(
+                409,
+                f"pair {pair_id} is number {row['position'] + 1} in this participant's order; pair "
+                f"{first_open['pair_id']} (number {first_open['position'] + 1}) must be answered first",
+            )
         try:
             cur = conn.execute(
                 "INSERT INTO answers (participant_id, pair_id, condition, choice, swapped, answered_at, "

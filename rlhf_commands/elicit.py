@@ -1,12 +1,14 @@
 """``train.py elicit``: run a preference-elicitation study in the browser (thesis §3.3, §9).
 
-Serves the app of :mod:`elicitation` on localhost by default and prints the participant link and the
-researcher's summary link (with the token). ``train.py elicit-export`` (:mod:`rlhf_commands.elicit_export`)
-turns the database into datasets.
+Serves the app of :mod:`elicitation` with waitress (a production WSGI server: a fixed pool of worker
+threads, idle connections closed after a timeout, bounded headers and bodies) on localhost by default,
+and prints the participant link and the researcher's summary link (with the token).
+``train.py elicit-export`` (:mod:`rlhf_commands.elicit_export`) turns the database into datasets.
 """
 
 from __future__ import annotations
 
+import logging
 import secrets
 import sys
 from dataclasses import dataclass
@@ -16,6 +18,7 @@ from typing import Literal
 import numpy as np
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
+WILDCARD = ("0.0.0.0", "::", "")
 
 
 @dataclass
@@ -28,8 +31,36 @@ class Args:
     port: int = 8000
     """TCP port (0 picks a free one)."""
     host: str = "127.0.0.1"
-    """Address to listen on. The default is reachable only from this machine; use 0.0.0.0 (or the
-    machine's address) deliberately to let others connect, ideally behind an HTTPS reverse proxy."""
+    """Address to listen on. The default is reachable only from this machine; use 0.0.0.0 (with
+    --allowed-host) or the machine's address deliberately to let others connect, ideally behind an
+    HTTPS reverse proxy."""
+    allowed_host: tuple[str, ...] = ()
+    """Host names participants' browsers may use to reach the server (the Host header; port ignored;
+    .example.org also allows its subdomains). Always allowed: localhost and the --host address.
+    Required with --host 0.0.0.0. "*" allows any (only behind a proxy that checks the Host)."""
+    threads: int = 8
+    """Worker threads running requests (a fixed pool; slow or idle connections do not take one)."""
+    connection_limit: int = 500
+    """Most connections open at once; more wait in the listen backlog until one closes."""
+    channel_timeout: int = 30
+    """Seconds a connection may stay idle (nothing received, no request running) before it is closed."""
+    trusted_proxy: str | None = None
+    """Address of your reverse proxy (e.g. 127.0.0.1): its X-Forwarded-For/-Proto headers are believed,
+    so the per-client rate limit sees the participants' addresses."""
+    new_participants_per_minute: int = 120
+    """New participants per minute, all clients together (also the burst allowed); more get HTTP 429
+    with Retry-After. 0 = no limit."""
+    new_participants_per_minute_per_ip: int = 20
+    """New participants per minute from one client address (also the burst). 0 = no limit."""
+    completion_code: str | None = None
+    """The code shown at the end to every participant, e.g. your Prolific study's completion code.
+    Default: a random code for each participant (stored with them)."""
+    completion_url: str | None = None
+    """Where the last page sends participants, e.g.
+    https://app.prolific.com/submissions/complete?cc=CODE ({completion_code} in it is replaced by the
+    participant's code)."""
+    access_log: bool = True
+    """Log one line per request to stderr (participant ids and query values redacted)."""
     condition: Literal["no-stats", "sum-of-rewards", "regret", "random"] = "random"
     """Interface condition of every participant, or "random": each new participant gets one of the
     three, block-balanced and seeded."""
@@ -49,23 +80,70 @@ class Args:
     token: str | None = None
     """Researcher token for the summary and export pages (default: a new random one, printed)."""
     max_body_bytes: int = 16384
-    """Largest accepted request body; larger requests get 413."""
+    """Largest accepted request body; larger requests get 413 (before the body is read)."""
     dry_run: bool = False
     """Create or check the database and print the links, then exit without serving."""
 
 
+def _allowed_hosts(args: Args) -> tuple[str, ...] | None:
+    """The Host names the app accepts (``None``: any)."""
+    if "*" in args.allowed_host:
+        return None
+    hosts = list(args.allowed_host)
+    if args.host in WILDCARD:
+        if not hosts:
+            raise ValueError(
+                f"--host {args.host or '(all)'} listens on every interface: name the host names participants "
+                "will use with --allowed-host (e.g. --allowed-host 192.168.1.20 or study.example.org)"
+            )
+    elif args.host not in LOOPBACK:
+        hosts.append(f"[{args.host}]" if ":" in args.host else args.host)
+    from elicitation.app import LOOPBACK_HOSTS
+
+    return (*LOOPBACK_HOSTS, *hosts)
+
+
+def _shown_host(args: Args) -> str:
+    if args.host in LOOPBACK:
+        return "localhost"
+    if args.host in WILDCARD:
+        named = [h for h in args.allowed_host if h != "*" and not h.startswith(".")]
+        return named[0] if named else "THIS-MACHINE"
+    return f"[{args.host}]" if ":" in args.host else args.host
+
+
 def run(args: Args) -> int:
     from elicitation import CONDITIONS, PairPool, create_app
-    from elicitation.server import make_threaded_server
+    from elicitation.server import ServerSettings, make_server
 
-    if args.port < 0 or args.port > 65535:
-        raise ValueError(f"--port: expected 0..65535, got {args.port}")
     if args.n_pairs < 1:
         raise ValueError(f"--n-pairs: expected at least 1, got {args.n_pairs}")
     if args.max_body_bytes < 1024:
         raise ValueError(f"--max-body-bytes: expected at least 1024, got {args.max_body_bytes}")
     if args.token is not None and len(args.token) < 16:
         raise ValueError("--token: expected at least 16 characters")
+    for flag, value in (
+        ("--new-participants-per-minute", args.new_participants_per_minute),
+        ("--new-participants-per-minute-per-ip", args.new_participants_per_minute_per_ip),
+    ):
+        if value < 0:
+            raise ValueError(f"{flag}: expected a whole number >= 0 (0 = no limit), got {value}")
+    try:
+        settings = ServerSettings(
+            host=args.host,
+            port=args.port,
+            threads=args.threads,
+            connection_limit=args.connection_limit,
+            channel_timeout_s=args.channel_timeout,
+            trusted_proxy=args.trusted_proxy,
+            access_log=args.access_log,
+        )
+    except ValueError as e:
+        raise ValueError(f"--{str(e).replace('_s:', ':').replace('_', '-')}") from None
+    allowed_hosts = _allowed_hosts(args)
+    from elicitation.app import check_completion
+
+    check_completion(args.completion_code, args.completion_url)
     if args.pairs is not None:
         pool = PairPool.from_dataset(args.pairs)
         source = str(args.pairs)
@@ -89,15 +167,17 @@ def run(args: Args) -> int:
         counterbalance=args.counterbalance,
         max_content_length=args.max_body_bytes,
         pairs_source=source,
+        allowed_hosts=allowed_hosts,
+        participants_per_minute=args.new_participants_per_minute,
+        participants_per_minute_per_client=args.new_participants_per_minute_per_ip,
+        completion_code=args.completion_code,
+        completion_url=args.completion_url,
     )
-    server = None if args.dry_run else make_threaded_server(app, args.host, args.port)
-    port = args.port if server is None else int(server.server_port)
-    shown = (
-        "localhost"
-        if args.host in LOOPBACK
-        else ("THIS-MACHINE" if args.host in ("0.0.0.0", "::") else args.host)
-    )
-    base = f"http://{shown}:{port}"
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr)
+    logging.getLogger("elicitation.access").setLevel(logging.INFO)
+    server = None if args.dry_run else make_server(app, settings)
+    port = args.port if server is None else server.port
+    base = f"http://{_shown_host(args)}:{port}"
     print(f"study database : {args.db}  ({len(pool)} pairs in the pool, {args.n_pairs} per participant)")
     print(
         f"conditions     : {', '.join(conditions)}; comprehension check {'on' if args.comprehension_check else 'off'}"
@@ -107,17 +187,20 @@ def run(args: Args) -> int:
     print(f"export afterwards: python train.py elicit-export --db {args.db} --out DIR")
     if args.host not in LOOPBACK:
         print(
-            f"warning: listening on {args.host}: anyone who can reach this machine on port {port} can take part",
+            f"warning: listening on {args.host or 'every interface'}: anyone who can reach this machine on "
+            f"port {port} can take part",
             file=sys.stderr,
         )
+    if allowed_hosts is None:
+        print("warning: --allowed-host '*': any Host header is accepted", file=sys.stderr)
     sys.stdout.flush()
     if server is None:
         return 0
-    print("serving; press Ctrl-C to stop", flush=True)
-    try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        print("stopped")
-    finally:
-        server.server_close()
+    print(
+        f"serving with waitress ({args.threads} threads, idle connections closed after "
+        f"{args.channel_timeout} s); press Ctrl-C to stop",
+        flush=True,
+    )
+    server.run_until_stopped()
+    print("stopped")
     return 0

@@ -23,7 +23,7 @@ def client(app):
 
 @pytest.fixture
 def participant(client):
-    r = client.post("/api/participants")
+    r = client.post("/api/participants", json={})
     assert r.status_code == 201
     return r.get_json()
 
@@ -60,7 +60,7 @@ def test_answer_is_stored_with_participant_condition_pair_choice_and_time(client
 def test_each_participant_gets_distinct_pairs_and_a_balanced_seeded_condition(make_app, pool):
     app = make_app(comprehension_check=False, n_pairs=10, seed=3)
     client = app.test_client()
-    people = [client.post("/api/participants").get_json() for _ in range(6)]
+    people = [client.post("/api/participants", json={}).get_json() for _ in range(6)]
     for p in people:
         assert len(set(p["pairs"])) == 10 and all(0 <= i < len(pool) for i in p["pairs"])
     conds = [p["condition"] for p in people]
@@ -71,7 +71,7 @@ def test_each_participant_gets_distinct_pairs_and_a_balanced_seeded_condition(ma
 
 def test_fixed_condition(make_app):
     client = make_app(comprehension_check=False, conditions="regret").test_client()
-    assert {client.post("/api/participants").get_json()["condition"] for _ in range(4)} == {"regret"}
+    assert {client.post("/api/participants", json={}).get_json()["condition"] for _ in range(4)} == {"regret"}
 
 
 @pytest.mark.parametrize(
@@ -134,18 +134,51 @@ def test_second_answer_to_the_same_pair_is_refused(client, participant, db_path)
         ('"left"', "application/json"),
         ("null", "application/json"),
         ("\xff\xfe", "application/json"),
-        ("participant=a&pair=1&choice=left", "application/x-www-form-urlencoded"),
+        ('{"participant": "a", "pair": NaN, "choice": "left"}', "application/json"),
+        ("[" * 5000 + "]" * 5000, "application/json"),
+        ('{"a":' * 5000 + "1" + "}" * 5000, "application/json"),
+        ("[" * 100_000, "application/json"),  # over the body limit too
     ],
 )
 def test_malformed_bodies_are_refused(client, participant, db_path, data, content_type):
     r = client.post("/api/answers", data=data, content_type=content_type)
-    assert r.status_code == 400
+    assert r.status_code in (400, 413)
+    assert r.is_json and r.get_json()["error"]
     assert count(db_path) == 0
+
+
+def test_deeply_nested_bodies_get_400_with_a_clear_message(client, participant, db_path):
+    """5,000-deep JSON used to raise RecursionError (HTTP 500); it is refused before parsing."""
+    deep = "[" * 5000 + "]" * 5000
+    for url in ("/api/answers", "/api/participants"):
+        r = client.post(url, data=deep, content_type="application/json")
+        assert r.status_code == 400
+        assert "nested 5000 levels deep" in r.get_json()["error"]
+    assert count(db_path) == 0
+    assert count(db_path, "participants") == 1  # the fixture's
+
+
+@pytest.mark.parametrize(
+    "content_type",
+    ["text/plain", "application/x-www-form-urlencoded", "multipart/form-data; boundary=x", None],
+)
+def test_json_endpoints_need_the_json_content_type(client, participant, db_path, content_type):
+    """What a foreign page can send without a CORS preflight (text/plain, forms) is refused: 415."""
+    body = json.dumps(
+        {"participant": participant["participant"], "pair": participant["pairs"][0], "choice": "left"}
+    )
+    headers = {} if content_type is None else {"Content-Type": content_type}
+    before = count(db_path, "participants")
+    assert client.post("/api/answers", data=body, headers=headers).status_code == 415
+    assert client.post("/api/participants", data="{}", headers=headers).status_code == 415
+    assert client.post("/api/participants", headers=headers).status_code == 415
+    assert count(db_path) == 0
+    assert count(db_path, "participants") == before
 
 
 def test_oversized_bodies_are_refused_with_413(make_app, db_path):
     client = make_app(comprehension_check=False, max_content_length=2048).test_client()
-    p = client.post("/api/participants").get_json()
+    p = client.post("/api/participants", json={}).get_json()
     body = {"participant": p["participant"], "pair": p["pairs"][0], "choice": "left", "pad": "x" * 5000}
     before = count(db_path, "participants")
     r = client.post("/api/answers", data=json.dumps(body), content_type="application/json")
@@ -252,7 +285,7 @@ def test_security_headers_and_escaping(make_app):
     r = client.get('/?external_id="><script>alert(1)</script>')
     assert b"<script>alert(1)" not in r.data
     assert "script-src 'self'" in r.headers["Content-Security-Policy"]
-    assert r.headers["Referrer-Policy"] == "no-referrer"
+    assert r.headers["Referrer-Policy"] == "same-origin"  # no Referer (with tokens) to other sites
     assert r.headers["X-Frame-Options"] == "DENY"
 
 

@@ -28,6 +28,7 @@ ARGS = [
 ]
 DOCS_IMG = Path(__file__).resolve().parents[2] / "docs" / "img"
 CHOICE_SEQUENCE = ["left", "right", "same", "cant_tell", "left"]
+PROLIFIC = "https://app.prolific.com/submissions/complete?cc={completion_code}"
 
 pytestmark = pytest.mark.browser
 
@@ -66,11 +67,29 @@ def docs_pool() -> PairPool:
 @pytest.mark.parametrize("condition", CONDITIONS)
 def test_a_participant_goes_through_the_study_in_a_browser(browser, docs_pool, condition, tmp_path):
     db = tmp_path / "study.sqlite"
-    app = create_app(db, docs_pool, condition, TOKEN, n_pairs=len(CHOICE_SEQUENCE), seed=4)
+    # One condition ends with the Prolific redirect (answered by Playwright, nothing leaves the machine).
+    redirect = condition == "regret"
+    app = create_app(
+        db,
+        docs_pool,
+        condition,
+        TOKEN,
+        n_pairs=len(CHOICE_SEQUENCE),
+        seed=4,
+        completion_code="C0DE1234" if redirect else None,
+        completion_url=PROLIFIC if redirect else None,
+    )
     page = browser.new_page(viewport={"width": 1280, "height": 900})
     page.set_default_timeout(10_000)
     console_errors: list[str] = []
     page.on("console", lambda m: console_errors.append(m.text) if m.type == "error" else None)
+    completed: list[str] = []
+
+    def prolific(route):
+        completed.append(route.request.url)
+        route.fulfill(status=200, content_type="text/html", body="<p id='prolific'>submission complete</p>")
+
+    page.route("https://app.prolific.com/**", prolific)
     shot = tmp_path / f"elicitation_{condition}.png"
     try:
         with ServerThread(app) as server:
@@ -115,6 +134,13 @@ def test_a_participant_goes_through_the_study_in_a_browser(browser, docs_pool, c
                 page.click(f"#choice-{choice}")
             assert "Thank you" in page.inner_text("main")
             code = page.inner_text("#completion-code")
+            if redirect:  # the end page sends the participant back to the platform by itself
+                assert code == "C0DE1234"
+                assert page.get_attribute("#completion-link", "href") == PROLIFIC.format(completion_code=code)
+                page.wait_for_url("https://app.prolific.com/**", timeout=15_000)
+                assert completed == [PROLIFIC.format(completion_code=code)]
+            else:
+                assert page.locator("#completion-link").count() == 0
     finally:
         page.close()
     assert not console_errors, console_errors  # e.g. a CSP violation

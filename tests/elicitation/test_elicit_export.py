@@ -20,7 +20,7 @@ def _simulate(client, db_path, pool, n_people: int, rng: np.random.Generator) ->
     rows as the participant saw them."""
     seen = []
     for _ in range(n_people):
-        p = client.post("/api/participants").get_json()
+        p = client.post("/api/participants", json={}).get_json()
         (pid,) = rows(db_path, "SELECT id FROM participants WHERE token = ?", (p["participant"],))[0]
         swapped = dict(
             rows(db_path, "SELECT pair_id, swapped FROM assignments WHERE participant_id = ?", (pid,))
@@ -102,7 +102,7 @@ def test_http_export_equals_the_file_export(simulated, db_path, tmp_path):
 
 def test_export_skips_conditions_without_answers_and_refuses_bad_paths(make_app, db_path, tmp_path):
     client = make_app(comprehension_check=False, conditions="sum-of-rewards").test_client()
-    p = client.post("/api/participants").get_json()
+    p = client.post("/api/participants", json={}).get_json()
     client.post(
         "/api/answers", json={"participant": p["participant"], "pair": p["pairs"][0], "choice": "right"}
     )

@@ -1,4 +1,4 @@
-"""Load test on loopback: the real threaded server, 50 concurrent simulated participants × 40 answers
+"""Load test on loopback: the real server (waitress, 8 worker threads), 50 concurrent simulated participants × 40 answers
 each; afterwards the database holds exactly the answers that were sent — nothing lost, nothing
 duplicated — and the retried duplicates were all refused with 409."""
 
@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import http.client
 import json
+import socket
 import threading
 import urllib.error
 import urllib.request
@@ -28,11 +29,20 @@ def _post(url: str, body: dict) -> tuple[int, dict]:
         with urllib.request.urlopen(req, timeout=TIMEOUT_S) as r:
             return r.status, json.loads(r.read())
     except urllib.error.HTTPError as e:
-        return e.code, json.loads(e.read())
+        raw = e.read()
+        try:
+            return e.code, json.loads(raw)
+        except ValueError:  # waitress's own refusals (413 before the body is read) are plain text
+            return e.code, {"error": raw.decode(errors="replace")}
 
 
 def test_fifty_concurrent_participants_lose_and_duplicate_nothing(make_app, db_path):
-    app = make_app(comprehension_check=False, n_pairs=N_ANSWERS)
+    app = make_app(
+        comprehension_check=False,
+        n_pairs=N_ANSWERS,
+        participants_per_minute=0,
+        participants_per_minute_per_client=0,
+    )
     sent: dict[str, dict[int, str]] = {}
     statuses: Counter[int] = Counter()
     errors: list[BaseException] = []
@@ -105,31 +115,32 @@ def test_fifty_concurrent_participants_lose_and_duplicate_nothing(make_app, db_p
 
 def test_the_real_server_refuses_oversized_and_chunked_bodies(make_app, db_path):
     """What the test client cannot show: a real socket, a body larger than the limit with and without
-    Content-Length (chunked), is refused with 413 (a truncated chunked body with 400) and nothing is stored."""
+    Content-Length (chunked), is refused with 413 by waitress before it is buffered (a body of spaces
+    within the limit with 400 by the app) and nothing is stored."""
     app = make_app(comprehension_check=False, max_content_length=4096)
-
-    def chunks(n: int):
-        for _ in range(n):
-            yield b" " * 1000
 
     with ServerThread(app) as server:
         status, p = _post(f"{server.url}/api/participants", {})
         assert status == 201
-        big = {"participant": p["participant"], "pair": p["pairs"][0], "choice": "left", "pad": "x" * 100_000}
-        assert _post(f"{server.url}/api/answers", big)[0] == 413
-        for n, want in ((50, 413), (2, 400)):
-            conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=TIMEOUT_S)
-            try:
-                conn.request(
-                    "POST",
-                    "/api/answers",
-                    body=chunks(n),
-                    encode_chunked=True,
-                    headers={"Content-Type": "application/json", "Transfer-Encoding": "chunked"},
+        # Only the headers are sent: the 413 comes before any of the announced 100 kB is read.
+        with socket.create_connection(("127.0.0.1", server.port), timeout=TIMEOUT_S) as sock:
+            sock.sendall(
+                b"POST /api/answers HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+                b"Content-Length: 100000\r\n\r\n"
+            )
+            assert sock.recv(4096).startswith(b"HTTP/1.1 413 ")
+        # Chunked (no Content-Length): one 6 kB chunk, sent whole before the server answers (so the
+        # client is not cut off mid-send), is refused; 2 kB of spaces reach the app and are not JSON.
+        for size, want in ((6000, b"413"), (2000, b"400")):
+            with socket.create_connection(("127.0.0.1", server.port), timeout=TIMEOUT_S) as sock:
+                sock.sendall(
+                    b"POST /api/answers HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+                    b"Transfer-Encoding: chunked\r\n\r\n"
+                    + f"{size:x}\r\n".encode()
+                    + b" " * size
+                    + b"\r\n0\r\n\r\n"
                 )
-                assert conn.getresponse().status == want
-            finally:
-                conn.close()
+                assert sock.recv(4096).split(b" ", 2)[1] == want
         ok = json.dumps({"participant": p["participant"], "pair": p["pairs"][0], "choice": "same"}).encode()
         conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=TIMEOUT_S)
         try:
