@@ -61,6 +61,7 @@ from elicitation.conditions import (
 from elicitation.links import ExportLinks
 from elicitation.pairs import PairPool
 from elicitation.ratelimit import RateLimiter, retry_after_header
+from elicitation.server import redact
 from elicitation.store import Refused
 from elicitation.svg import board_svg, legend_icon
 
@@ -113,8 +114,6 @@ class StudyFlask(Flask):
     def log_exception(
         self, exc_info: tuple[type, BaseException, TracebackType] | tuple[None, None, None]
     ) -> None:
-        from elicitation.server import redact
-
         self.logger.error("Exception on %s [%s]", redact(request.path), request.method, exc_info=exc_info)
 
 

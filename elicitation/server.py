@@ -155,9 +155,12 @@ class Server:
         self._inner.run()
 
     def stop(self) -> None:
-        """End :meth:`run` from another thread: every socket is closed inside the event loop (through
-        waitress's trigger), which then has nothing left to wait on."""
+        """End :meth:`run` from another thread: the worker threads finish the requests they are running
+        and stop, then every socket is closed inside the event loop (through waitress's trigger), which
+        then has nothing left to wait on."""
         from waitress.trigger import trigger
+
+        self._dispatcher.shutdown(timeout=5)
 
         def close_all(_: Any = None) -> None:
             for dispatcher in list(self._map.values()):

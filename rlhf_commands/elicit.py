@@ -28,39 +28,6 @@ class Args:
 
     db: Path
     """SQLite file of the study (created if missing; reopened to continue a study)."""
-    port: int = 8000
-    """TCP port (0 picks a free one)."""
-    host: str = "127.0.0.1"
-    """Address to listen on. The default is reachable only from this machine; use 0.0.0.0 (with
-    --allowed-host) or the machine's address deliberately to let others connect, ideally behind an
-    HTTPS reverse proxy."""
-    allowed_host: tuple[str, ...] = ()
-    """Host names participants' browsers may use to reach the server (the Host header; port ignored;
-    .example.org also allows its subdomains). Always allowed: localhost and the --host address.
-    Required with --host 0.0.0.0. "*" allows any (only behind a proxy that checks the Host)."""
-    threads: int = 8
-    """Worker threads running requests (a fixed pool; slow or idle connections do not take one)."""
-    connection_limit: int = 500
-    """Most connections open at once; more wait in the listen backlog until one closes."""
-    channel_timeout: int = 30
-    """Seconds a connection may stay idle (nothing received, no request running) before it is closed."""
-    trusted_proxy: str | None = None
-    """Address of your reverse proxy (e.g. 127.0.0.1): its X-Forwarded-For/-Proto headers are believed,
-    so the per-client rate limit sees the participants' addresses."""
-    new_participants_per_minute: int = 120
-    """New participants per minute, all clients together (also the burst allowed); more get HTTP 429
-    with Retry-After. 0 = no limit."""
-    new_participants_per_minute_per_ip: int = 20
-    """New participants per minute from one client address (also the burst). 0 = no limit."""
-    completion_code: str | None = None
-    """The code shown at the end to every participant, e.g. your Prolific study's completion code.
-    Default: a random code for each participant (stored with them)."""
-    completion_url: str | None = None
-    """Where the last page sends participants, e.g.
-    https://app.prolific.com/submissions/complete?cc=CODE ({completion_code} in it is replaced by the
-    participant's code)."""
-    access_log: bool = True
-    """Log one line per request to stderr (participant ids and query values redacted)."""
     condition: Literal["no-stats", "sum-of-rewards", "regret", "random"] = "random"
     """Interface condition of every participant, or "random": each new participant gets one of the
     three, block-balanced and seeded."""
@@ -77,10 +44,43 @@ class Args:
     """Participants must answer a short quiz on the money rules correctly before the pairs."""
     counterbalance: bool = True
     """Show each pair's two segments in random left/right order."""
+    completion_code: str | None = None
+    """The code shown at the end to every participant, e.g. your Prolific study's completion code.
+    Default: a random code for each participant (stored with them)."""
+    completion_url: str | None = None
+    """Where the last page sends participants, e.g.
+    https://app.prolific.com/submissions/complete?cc=CODE ({completion_code} in it is replaced by the
+    participant's code)."""
     token: str | None = None
     """Researcher token for the summary and export pages (default: a new random one, printed)."""
+    host: str = "127.0.0.1"
+    """Address to listen on. The default is reachable only from this machine; use 0.0.0.0 (with
+    --allowed-host) or the machine's address deliberately to let others connect, ideally behind an
+    HTTPS reverse proxy."""
+    port: int = 8000
+    """TCP port (0 picks a free one)."""
+    allowed_host: tuple[str, ...] = ()
+    """Host names participants' browsers may use to reach the server (the Host header; port ignored;
+    .example.org also allows its subdomains). Always allowed: localhost and the --host address.
+    Required with --host 0.0.0.0. "*" allows any (only behind a proxy that checks the Host)."""
+    threads: int = 8
+    """Worker threads running requests (a fixed pool; slow or idle connections do not take one)."""
+    connection_limit: int = 500
+    """Most connections open at once; more wait in the listen backlog until one closes."""
+    channel_timeout: int = 30
+    """Seconds a connection may stay idle (nothing received, no request running) before it is closed."""
     max_body_bytes: int = 16384
     """Largest accepted request body; larger requests get 413 (before the body is read)."""
+    trusted_proxy: str | None = None
+    """Address of your reverse proxy (e.g. 127.0.0.1): its X-Forwarded-For/-Proto headers are believed,
+    so the per-client rate limit sees the participants' addresses."""
+    new_participants_per_minute: int = 120
+    """New participants per minute, all clients together (also the burst allowed); more get HTTP 429
+    with Retry-After. 0 = no limit."""
+    new_participants_per_minute_per_ip: int = 20
+    """New participants per minute from one client address (also the burst). 0 = no limit."""
+    access_log: bool = True
+    """Log one line per request to stderr (participant ids and query values redacted)."""
     dry_run: bool = False
     """Create or check the database and print the links, then exit without serving."""
 

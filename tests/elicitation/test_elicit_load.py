@@ -6,11 +6,17 @@ from __future__ import annotations
 
 import http.client
 import json
+import os
+import re
+import signal
 import socket
+import subprocess
+import sys
 import threading
 import urllib.error
 import urllib.request
 from collections import Counter
+from pathlib import Path
 
 from elicit_helpers import rows
 
@@ -19,6 +25,7 @@ from elicitation import CHOICES, ServerThread
 N_PARTICIPANTS = 50
 N_ANSWERS = 40
 TIMEOUT_S = 20.0
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _post(url: str, body: dict) -> tuple[int, dict]:
@@ -155,3 +162,120 @@ def test_the_real_server_refuses_oversized_and_chunked_bodies(make_app, db_path)
         finally:
             conn.close()
     assert rows(db_path, "SELECT choice FROM answers") == [("same",)]
+
+
+def _start_command(db, *extra: str) -> tuple[subprocess.Popen, str]:
+    """`train.py elicit` on a free port; returns the process and its base URL."""
+    cmd = [
+        sys.executable,
+        str(REPO / "train.py"),
+        "elicit",
+        "--db",
+        str(db),
+        "--port",
+        "0",
+        "--pool-size",
+        "100",
+    ]
+    cmd += [
+        "--n-pairs",
+        str(KILL_PAIRS),
+        "--no-comprehension-check",
+        "--token",
+        "k" * 20,
+        "--no-access-log",
+        *extra,
+    ]
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        cwd=REPO,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    for _ in range(20):
+        m = re.match(r"participant link: (http://\S+)/", proc.stdout.readline())
+        if m:
+            return proc, m.group(1).replace("localhost", "127.0.0.1")
+    proc.kill()
+    raise AssertionError("the server printed no participant link")
+
+
+KILL_PARTICIPANTS = 5
+KILL_PAIRS = 40
+
+
+def test_acknowledged_answers_survive_kill_9_and_the_study_continues(tmp_path):
+    """kill -9 the real command while 5 participants answer at once: after a restart on the same
+    database every acknowledged answer is there, nothing is duplicated, each participant's answers
+    are a prefix of their order (at most one unacknowledged answer extra), and they can finish."""
+    db = tmp_path / "study.sqlite"
+    proc, base = _start_command(db)
+    acked: dict[str, dict[int, str]] = {}
+    unsure: dict[str, int] = {}
+    lock = threading.Lock()
+    enough = threading.Event()
+    try:
+        people = []
+        for _ in range(KILL_PARTICIPANTS):
+            status, p = _post(f"{base}/api/participants", {})
+            assert status == 201, p
+            people.append(p)
+            acked[p["participant"]] = {}
+
+        def answer_all(p: dict) -> None:
+            for k, pair in enumerate(p["pairs"]):
+                choice = CHOICES[k % len(CHOICES)]
+                try:
+                    status, body = _post(
+                        f"{base}/api/answers",
+                        {"participant": p["participant"], "pair": pair, "choice": choice},
+                    )
+                except (OSError, http.client.HTTPException):  # the server is gone
+                    with lock:
+                        unsure[p["participant"]] = pair
+                    return
+                assert status == 201, body
+                with lock:
+                    acked[p["participant"]][pair] = choice
+                    if sum(map(len, acked.values())) >= 60:
+                        enough.set()
+
+        threads = [threading.Thread(target=answer_all, args=(p,), daemon=True) for p in people]
+        for t in threads:
+            t.start()
+        assert enough.wait(timeout=60), "too few answers before the kill"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        for t in threads:
+            t.join(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    n_acked = sum(map(len, acked.values()))
+    assert 60 <= n_acked < KILL_PARTICIPANTS * KILL_PAIRS
+
+    proc, base = _start_command(db)
+    try:
+        for p in people:
+            tok = p["participant"]
+            with urllib.request.urlopen(f"{base}/api/participants/{tok}", timeout=TIMEOUT_S) as r:
+                state = json.loads(r.read())
+            answered = {int(k): v for k, v in state["answered"].items()}
+            assert acked[tok].items() <= answered.items()  # nothing acknowledged is lost
+            extra = set(answered) - set(acked[tok])
+            assert extra <= ({unsure[tok]} if tok in unsure else set())
+            assert set(answered) == set(p["pairs"][: len(answered)])  # a prefix of the order
+            for k, pair in enumerate(p["pairs"][len(answered) :], start=len(answered)):
+                status, body = _post(
+                    f"{base}/api/answers",
+                    {"participant": tok, "pair": pair, "choice": CHOICES[k % len(CHOICES)]},
+                )
+                assert status == 201, body
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=15)
+    stored = rows(db, "SELECT participant_id, pair_id FROM answers")
+    assert len(stored) == len(set(stored)) == KILL_PARTICIPANTS * KILL_PAIRS

@@ -156,6 +156,7 @@ def test_no_server_banner_and_a_redacted_access_log(app, caplog):
         for h in (headers, request(f"{server.url}/nope")[1]):
             assert "Server" not in h
             assert not any(w in str(h).lower() for w in ("werkzeug", "python", "waitress"))
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]  # e.g. a worker racing the stop
     lines = [r.getMessage() for r in caplog.records if r.name == "elicitation.access"]
     assert len(lines) >= 6
     log = "\n".join(lines)
