@@ -17,7 +17,7 @@ import re
 import threading
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from flask import Flask
@@ -96,8 +96,10 @@ class ServerSettings:
     """TCP port; 0 picks a free one."""
     threads: int = 8
     """Worker threads running the app (a fixed pool)."""
-    connection_limit: int = 500
-    """Most connections open at once; more wait in the listen backlog until one closes."""
+    connection_limit: int = 1000
+    """Most connections open at once; more wait in the listen backlog until one closes. Each open
+    connection needs a file descriptor: the process' soft limit is raised for them if it is lower, and
+    the limit is lowered (with a warning) where the hard limit does not allow that many."""
     channel_timeout_s: int = 30
     """Seconds a connection may stay idle (nothing received, no request running) before it is closed."""
     cleanup_interval_s: int | None = None
@@ -129,6 +131,49 @@ class ServerSettings:
         if self.cleanup_interval_s is not None:
             return self.cleanup_interval_s
         return max(1, min(30, self.channel_timeout_s // 2))
+
+
+FD_RESERVE = 64
+"""File descriptors kept free beside the connections (listening sockets, database, logs, trigger)."""
+SERVER_LOG = logging.getLogger("elicitation.server")
+
+
+def fd_budget(connection_limit: int, soft: int, hard: int) -> tuple[int, int]:
+    """``(connections, soft limit)``: the soft file-descriptor limit to set so that
+    ``connection_limit`` connections fit beside :data:`FD_RESERVE` others (never above ``hard``; a
+    negative limit means unlimited), and how many connections then fit."""
+    unlimited = hard < 0
+    needed = connection_limit + FD_RESERVE
+    if soft >= 0 and soft >= needed:
+        return connection_limit, soft
+    new_soft = needed if unlimited else min(hard, needed)
+    return min(connection_limit, max(1, new_soft - FD_RESERVE)), new_soft
+
+
+def _fit_file_descriptors(settings: ServerSettings) -> ServerSettings:
+    """Raise the soft limit on open files for ``settings.connection_limit`` connections, or lower the
+    connection limit to what the hard limit allows (waitress would otherwise spin on ``EMFILE``)."""
+    try:
+        import resource
+    except ImportError:  # not on POSIX
+        return settings
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    limit, new_soft = fd_budget(settings.connection_limit, soft, hard)
+    if new_soft != soft:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (new_soft, hard))
+        except (ValueError, OSError):  # keep the old limit and fit the connections into it
+            new_soft = soft
+            limit = min(settings.connection_limit, max(1, soft - FD_RESERVE))
+    if limit < settings.connection_limit:
+        SERVER_LOG.warning(
+            "connection limit lowered from %d to %d to fit the limit on open files (ulimit -n %d)",
+            settings.connection_limit,
+            limit,
+            new_soft,
+        )
+        return replace(settings, connection_limit=limit)
+    return settings
 
 
 def _install_redaction() -> None:
@@ -203,7 +248,7 @@ def make_server(app: Flask, settings: ServerSettings | None = None) -> Server:
     """
     import waitress
 
-    s = ServerSettings() if settings is None else settings
+    s = _fit_file_descriptors(ServerSettings() if settings is None else settings)
     _install_redaction()
     wsgi: Any = AccessLogMiddleware(app) if s.access_log else app
     proxy: dict[str, Any] = {}

@@ -65,8 +65,9 @@ class Args:
     Required with --host 0.0.0.0. "*" allows any (only behind a proxy that checks the Host)."""
     threads: int = 8
     """Worker threads running requests (a fixed pool; slow or idle connections do not take one)."""
-    connection_limit: int = 500
-    """Most connections open at once; more wait in the listen backlog until one closes."""
+    connection_limit: int = 1000
+    """Most connections open at once; more wait in the listen backlog until one closes (the open-files
+    limit is raised for them, or this lowered with a warning)."""
     channel_timeout: int = 30
     """Seconds a connection may stay idle (nothing received, no request running) before it is closed."""
     max_body_bytes: int = 16384

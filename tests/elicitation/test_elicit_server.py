@@ -164,3 +164,19 @@ def test_no_server_banner_and_a_redacted_access_log(app, caplog):
     assert '"GET /p/[redacted]/instructions" 200' in log
     assert '"GET /summary?token=[redacted]" 200' in log
     assert '"POST /api/participants" 201' in log
+
+
+@pytest.mark.parametrize(
+    "limit, soft, hard, want",
+    [
+        (1000, 20000, 20000, (1000, 20000)),  # enough already: untouched
+        (1000, 1024, 4096, (1000, 1064)),  # raised to what is needed
+        (1000, 256, -1, (1000, 1064)),  # hard limit unlimited (RLIM_INFINITY)
+        (1000, 256, 512, (448, 512)),  # the hard limit caps it: fewer connections
+        (10, 8, 8, (1, 8)),  # never below one connection
+    ],
+)
+def test_the_connection_limit_fits_the_open_files_limit(limit, soft, hard, want):
+    from elicitation.server import fd_budget
+
+    assert fd_budget(limit, soft, hard) == want
