@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import importlib.util
+import os
+import sys
 import warnings
 
 import gymnasium as gym
@@ -23,6 +25,10 @@ from delivery_env.rendering import (
 )
 from rlhf.planning import value_iteration
 
+# The "human" render mode opens a pygame window: without a display, SDL's dummy driver.
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+HAVE_PYGAME = importlib.util.find_spec("pygame") is not None
+
 IDS = ["delivery_env/Delivery-v0", "delivery_env/RandomDelivery-v0"]
 UP, DOWN, LEFT, RIGHT = range(4)
 
@@ -33,7 +39,8 @@ def test_gymnasium_and_sb3_checkers_pass_without_warnings(env_id: str, render_mo
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         env = gym.make(env_id, render_mode=render_mode)
-        check_env(env.unwrapped)
+        # check_env also makes the env in every declared render mode, "human" (pygame) included.
+        check_env(env.unwrapped, skip_render_check=not HAVE_PYGAME)
         sb3_check_env(env.unwrapped, warn=True)
         sb3_check_env(env, warn=True)
         env.close()
@@ -256,16 +263,32 @@ def test_render_board_path_png_and_errors(tmp_path) -> None:
         encode_png(plain.astype(float))
 
 
-def test_render_without_mode_warns_and_human_mode() -> None:
+def test_render_without_mode_warns() -> None:
     env = DeliveryEnv()
     env.reset(seed=0)
     with pytest.warns(UserWarning, match="without specifying any render mode"):
         assert env.render() is None
-    if importlib.util.find_spec("pygame") is None:
-        human = DeliveryEnv(render_mode="human")
-        human.reset(seed=0)  # falls back to the text board on stdout
-        human.step(0)
-        human.close()
+
+
+@pytest.mark.skipif(not HAVE_PYGAME, reason="the [render] extra (pygame) is not installed")
+def test_human_mode_opens_a_pygame_window() -> None:
+    import pygame
+
+    human = DeliveryEnv(render_mode="human")
+    human.reset(seed=0)
+    assert pygame.display.get_surface().get_size() == (481, 481)
+    human.step(0)
+    human.close()
+    assert not pygame.display.get_init()
+
+
+def test_human_mode_without_pygame_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "pygame", None)  # `import pygame` now raises ImportError
+    with pytest.raises(ImportError, match=r'render_mode="human" needs pygame.*regret-rlhf\[render\]'):
+        DeliveryEnv(render_mode="human")
+    with pytest.raises(gym.error.DependencyNotInstalled):
+        gym.make("delivery_env/Delivery-v0", render_mode="human")
+    DeliveryEnv(render_mode="ansi")  # the other modes need no pygame
 
 
 def test_human_rendering_wrapper() -> None:
