@@ -313,6 +313,14 @@ class DeliveryEnv(gym.Env):  # type: ignore[type-arg]
         """``(C, rows, cols)`` of the image modes (``obs.reshape`` to it); None for index/coordinates."""
         return self._observe.image_shape
 
+    def start_state_options(self, state: int) -> dict[str, Any]:
+        """The ``reset`` options that start an episode in ``state`` (``rlhf.rollouts.StartStateEnv``).
+
+        Raises:
+            ValueError: if ``state`` is not a start cell (terminal, a house, or off the board).
+        """
+        return {"start_state": self._check_start(state)}
+
     def state_observations(self, states: NDArray[np.integer] | None = None) -> NDArray[Any]:
         """The observation of each tabular state, ``(n, *observation_space.shape)``.
 
