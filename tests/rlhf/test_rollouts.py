@@ -9,6 +9,8 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import delivery_env  # noqa: F401  (registers the ids)
 from delivery_env import Board, DeliveryEnv
@@ -358,3 +360,46 @@ def test_trajectory_shapes_are_checked() -> None:
         Trajectory(np.zeros(3), np.zeros(3, np.int64), np.zeros(3), True, 2)
     with pytest.raises(ValueError, match="non-empty sequence of Trajectory"):
         fragment([], 3, np.random.default_rng(0))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    lengths=st.lists(st.integers(1, 9), min_size=1, max_size=6),
+    ends=st.lists(st.booleans(), min_size=6, max_size=6),
+    length=st.integers(1, 5),
+    include_absorbing=st.booleans(),
+    seed=st.integers(0, 2**16),
+)
+def test_fragments_are_exact_windows(lengths, ends, length, include_absorbing, seed) -> None:
+    """Observation ``1000 · episode + step`` tells every window apart: each segment is a contiguous
+    window of one episode, padded with its terminal observation only after a termination."""
+    trajs = [
+        Trajectory(
+            1000.0 * k + np.arange(t + 1, dtype=np.float32)[:, None],
+            np.zeros(t, np.int64),
+            np.ones(t),
+            ends[k],
+            3,
+        )
+        for k, t in enumerate(lengths)
+    ]
+    fits = any((ends[k] and include_absorbing) or t >= length for k, t in enumerate(lengths))
+    if not fits:
+        with pytest.raises(ValueError, match="no window"):
+            fragment(
+                trajs, 10, np.random.default_rng(seed), length=length, include_absorbing=include_absorbing
+            )
+        return
+    seg = fragment(trajs, 50, np.random.default_rng(seed), length=length, include_absorbing=include_absorbing)
+    obs = seg.observations[..., 0].astype(np.int64)
+    k, t0 = np.divmod(obs[:, 0], 1000)
+    t_len = np.asarray(lengths)[k]
+    assert np.all(t0 < t_len)
+    np.testing.assert_array_equal(
+        obs, 1000 * k[:, None] + np.minimum(t0[:, None] + np.arange(length + 1), t_len[:, None])
+    )
+    real = t0[:, None] + np.arange(length) < t_len[:, None]
+    np.testing.assert_array_equal(seg.absorbing, ~real)
+    assert np.all(np.asarray(ends)[k][seg.absorbing.any(axis=1)])  # padding only after a termination
+    np.testing.assert_array_equal(seg.rewards, real.astype(float))
+    np.testing.assert_array_equal(seg.terminated.any(axis=1), np.asarray(ends)[k] & (t0 + length >= t_len))
