@@ -999,7 +999,7 @@ def same_start_segments(
 def _resolve_pairing(env: Any, pairing: str) -> str:
     if pairing not in PAIRINGS:
         raise ValueError(f"pairing: expected one of {PAIRINGS}, got {pairing!r}")
-    can = not _is_vec_env(env) and isinstance(getattr(env, "unwrapped", None), StartStateEnv)
+    can = isinstance(env, gym.Env) and isinstance(env.unwrapped, StartStateEnv)
     if pairing == "auto":
         return "same_start" if can else "random"
     return pairing
