@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import json
 import os
-import zipfile
-import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,7 +29,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from rlhf.io import write_npz
+from rlhf.io import DEFAULT_LIMITS, ReadLimits, check_int_range, loads_json, read_npz, write_npz
 from rlhf.segments import Segments
 
 FORMAT_VERSION = 1
@@ -39,6 +37,7 @@ FORMAT_VERSION = 1
 
 _ARRAY_KEYS = ("first_states", "first_actions", "second_states", "second_actions", "labels")
 _REQUIRED_KEYS = ("format_version", *_ARRAY_KEYS, "metadata")
+_INT64_MAX = int(np.iinfo(np.int64).max)
 
 
 def _readonly(a: NDArray) -> NDArray:
@@ -205,24 +204,29 @@ class PreferenceDataset:
         )
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> PreferenceDataset:
-        """Read a dataset written by :meth:`save` (``allow_pickle=False``).
+    def load(cls, path: str | os.PathLike[str], *, limits: ReadLimits = DEFAULT_LIMITS) -> PreferenceDataset:
+        """Read a dataset written by :meth:`save`, treating the file as hostile (:func:`rlhf.io.read_npz`:
+        no pickles, every member a real ``.npy``, sizes bounded before reading, decompression bounded).
+
+        Args:
+            limits: the reader's bounds (the defaults fit millions of pairs).
 
         Raises:
-            ValueError: the message names the file and the problem (not an ``.npz`` archive, truncated
-                or corrupt, pickled objects, missing keys, unknown ``format_version``, wrong shapes or
-                dtypes, labels outside ``[0, 1]``).
+            ValueError: the message names the file, the member and the problem (not an ``.npz`` archive,
+                truncated or corrupt, pickled objects, a member that is not ``.npy``, too large, missing
+                keys, unknown ``format_version``, wrong shapes or dtypes, ids outside int64, metadata
+                that is not a bounded JSON object, labels outside ``[0, 1]``).
             FileNotFoundError: if ``path`` does not exist.
         """
         path = Path(path)
         if not path.exists():
             raise FileNotFoundError(f"{path}: no such preference dataset file")
-        arrays = _read_npz(path)
+        arrays = read_npz(path, limits=limits)
         missing = [k for k in _REQUIRED_KEYS if k not in arrays]
         if missing:
             raise ValueError(f"{path}: not a preference dataset, missing keys {missing}")
         version = arrays["format_version"]
-        if version.shape != () or not np.issubdtype(version.dtype, np.integer):
+        if version.shape != () or version.dtype.kind not in "iu":
             raise ValueError(
                 f"{path}: format_version must be an integer scalar, got {version.dtype} {version.shape}"
             )
@@ -236,40 +240,26 @@ class PreferenceDataset:
                 f"{path}: metadata must be one JSON string, got {meta_arr.dtype} {meta_arr.shape}"
             )
         try:
-            metadata = json.loads(str(meta_arr[0]))
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path}: metadata is not valid JSON ({e.msg})") from None
+            text = str(meta_arr[0])
+        except (ValueError, UnicodeError):
+            raise ValueError(f"{path}: metadata is not valid text (invalid code points)") from None
+        try:
+            metadata = loads_json(text, "metadata")
+        except ValueError as e:
+            raise ValueError(
+                f"{path}: {str(e).replace('metadata: not valid JSON', 'metadata is not valid JSON')}"
+            ) from None
         if not isinstance(metadata, dict):
             raise ValueError(f"{path}: metadata must be a JSON object, got {type(metadata).__name__}")
+        ids = {}
         for key in ("first_states", "first_actions", "second_states", "second_actions"):
             arr = arrays[key]
-            if arr.ndim != 2 or not np.issubdtype(arr.dtype, np.integer):
+            if arr.ndim != 2 or arr.dtype.kind not in "iu":
                 raise ValueError(f"{path}: {key} must be a 2-D integer array, got {arr.dtype} {arr.shape}")
+            ids[key] = check_int_range(arr, f"{path}: {key}", 0, _INT64_MAX)
         try:
-            first = Segments(arrays["first_states"], arrays["first_actions"])
-            second = Segments(arrays["second_states"], arrays["second_actions"])
+            first = Segments(ids["first_states"], ids["first_actions"])
+            second = Segments(ids["second_states"], ids["second_actions"])
             return cls(first, second, arrays["labels"], metadata)
         except ValueError as e:
             raise ValueError(f"{path}: {e}") from None
-
-
-def _read_npz(path: Path) -> dict[str, NDArray]:
-    """All arrays of an ``.npz`` file, read eagerly with ``allow_pickle=False``; errors name the file."""
-    with open(path, "rb") as f:
-        magic = f.read(4)
-    if not magic:
-        raise ValueError(f"{path}: empty file, expected an .npz archive")
-    if magic != b"PK\x03\x04":
-        what = "a single .npy array" if magic == b"\x93NUM" else "unknown content"
-        raise ValueError(f"{path}: not an .npz archive ({what})")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
-    except ValueError as e:
-        if "pickle" in str(e).lower():
-            raise ValueError(
-                f"{path}: contains pickled objects, which are refused (allow_pickle=False)"
-            ) from None
-        raise ValueError(f"{path}: corrupt or truncated .npz file ({e})") from None
-    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, KeyError) as e:
-        raise ValueError(f"{path}: corrupt or truncated .npz file ({type(e).__name__}: {e})") from None

@@ -32,6 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rlhf.datasets import PreferenceDataset, check_labels
+from rlhf.io import DEFAULT_LIMITS, ReadLimits, check_int_range, read_npy
 from rlhf.segments import Segments
 
 PAIRS_SUFFIX = "_full_filtered_segment_pairs.npy"
@@ -40,6 +41,7 @@ LABELS_SUFFIX = "_full_filtered_Y.npy"
 MOVES: NDArray[np.int64] = np.array([(-1, 0), (1, 0), (0, -1), (0, 1)], dtype=np.int64)
 """``(4, 2)``: the ``(d_row, d_col)`` of actions 0 … 3 (up, down, left, right)."""
 MOVES.flags.writeable = False
+_INT64_MIN, _INT64_MAX = int(np.iinfo(np.int64).min), int(np.iinfo(np.int64).max)
 PADDING_ACTION = 0
 """Action index stored for a ``(0, 0)`` padding move (inside the absorbing state any action is a no-op)."""
 
@@ -91,34 +93,15 @@ def unpaired_human_files(folder: str | os.PathLike[str]) -> list[Path]:
     return sorted(out)
 
 
-def load_npy(path: str | os.PathLike[str]) -> NDArray:
-    """Read one ``.npy`` array with ``allow_pickle=False``; every failure is a ``ValueError`` naming the file.
+def load_npy(path: str | os.PathLike[str], *, limits: ReadLimits = DEFAULT_LIMITS) -> NDArray:
+    """Read one ``.npy`` array as a hostile file (:func:`rlhf.io.read_npy`: no pickles, a bounded header,
+    plain bool/int/float/str dtypes, shape × itemsize bounded and checked against the file size).
 
     Raises:
-        ValueError: missing, empty, pickled objects, truncated or corrupt, or not a plain ``.npy`` array.
+        ValueError: naming the file (missing, empty, pickled objects, truncated or corrupt, too large,
+            not a plain ``.npy`` array).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: file not found")
-    if path.stat().st_size == 0:
-        raise ValueError(f"{path}: empty file")
-    with open(path, "rb") as f:
-        magic = f.read(6)
-    if magic != b"\x93NUMPY":
-        raise ValueError(f"{path}: not a .npy file (bad header)")
-    try:
-        arr = np.load(path, allow_pickle=False)
-    except ValueError as e:
-        if "pickle" in str(e).lower() or "object" in str(e).lower():
-            raise ValueError(
-                f"{path}: contains pickled objects, which are refused (allow_pickle=False)"
-            ) from None
-        raise ValueError(f"{path}: corrupt or truncated .npy file ({e})") from None
-    except (EOFError, OSError) as e:
-        raise ValueError(f"{path}: corrupt or truncated .npy file ({e})") from None
-    if not isinstance(arr, np.ndarray):
-        raise ValueError(f"{path}: expected a single .npy array, got {type(arr).__name__}")
-    return arr
+    return read_npy(path, limits=limits)
 
 
 def _deterministic_successors(mdp: Any) -> NDArray[np.int64]:
@@ -174,6 +157,9 @@ def segments_from_moves(
             f"{where}: moves must have shape ({cells.shape[0]}, L, 2) with L >= 1 to match the cells, "
             f"got {moves.shape}"
         )
+    # Compared in their own dtype first: a uint64 >= 2**63 would wrap in the cast (2**64 - 1 to -1, a move).
+    cells = check_int_range(cells, f"{where}: cells", _INT64_MIN, _INT64_MAX) if cells.size else cells
+    moves = check_int_range(moves, f"{where}: moves", _INT64_MIN, _INT64_MAX) if moves.size else moves
     cells = cells.astype(np.int64)
     moves = moves.astype(np.int64)
     m, length = moves.shape[0], moves.shape[1]
@@ -242,8 +228,10 @@ def load_human_condition(
     p_path, y_path = pairs_path(folder, condition), labels_path(folder, condition)
     pairs = load_npy(p_path)
     y = load_npy(y_path)
-    if not np.issubdtype(pairs.dtype, np.integer):
+    if pairs.dtype.kind not in "iu":
         raise ValueError(f"{p_path}: expected integer cells and moves, got dtype {pairs.dtype}")
+    if pairs.size:  # in the file's own dtype: a uint64 >= 2**63 must not wrap into a valid move
+        check_int_range(pairs, f"{p_path}: cells and moves", _INT64_MIN, _INT64_MAX)
     if pairs.ndim != 4 or pairs.shape[1] != 2 or pairs.shape[2] < 2 or pairs.shape[3] != 2:
         raise ValueError(f"{p_path}: expected shape (N, 2, L+1, 2) (e.g. (N, 2, 4, 2)), got {pairs.shape}")
     n = pairs.shape[0]

@@ -1,15 +1,19 @@
-"""Atomic file writing: write to a temporary file beside the target, then rename."""
+"""Files on disk: atomic writes (a temporary file beside the target, then rename) and safe reads of
+``.npy``/``.npz``/JSON files from others (bounded, no pickles, one ``ValueError`` per problem)."""
 
 from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Iterator
 
 import numpy as np
+from numpy.typing import NDArray
 
 
 def _umask() -> int:
@@ -68,3 +72,429 @@ def _json_default(obj: Any) -> Any:
     if isinstance(obj, Path):
         return str(obj)
     raise TypeError(f"cannot write {type(obj).__name__} as JSON")
+
+
+# --------------------------------------------------------------------------- safe reading
+#
+# Files from others (shared datasets, uploads, a colleague's run) are read as hostile: every check
+# happens before memory is committed, so a crafted file costs at most the bounds below, and every
+# failure is one ``ValueError`` naming the file, the member and what was expected.
+
+_NPY_MAGIC = b"\x93NUMPY"
+_ZIP_MAGIC = b"PK\x03\x04"
+_EMPTY_ZIP_MAGIC = b"PK\x05\x06"
+_CHUNK = 1 << 20
+
+ALLOWED_KINDS: frozenset[str] = frozenset("biufU")
+"""Array kinds a reader accepts by default: bool, signed and unsigned integers, floats, unicode."""
+
+_KIND_NAMES = {"b": "bool", "i": "signed integer", "u": "unsigned integer", "f": "float", "U": "str"}
+
+
+@dataclass(frozen=True)
+class ReadLimits:
+    """Bounds of :func:`read_npz` / :func:`read_npy`, checked before any data is read.
+
+    The defaults fit datasets of millions of preference pairs and refuse anything that would need
+    more memory than a laptop has to spare.
+    """
+
+    max_array_bytes: int = 512 << 20
+    """Largest data of one array (shape × itemsize), in bytes."""
+    max_total_bytes: int = 1 << 30
+    """Largest data of all arrays of one file together."""
+    max_header_bytes: int = 10_000
+    """Largest ``.npy`` header (numpy's own default bound)."""
+    max_members: int = 64
+    """Most members of one ``.npz`` archive."""
+    max_ratio: int = 200
+    """Largest compression ratio (uncompressed / compressed size) of a member larger than
+    ``ratio_floor``: a deflate bomb is refused from the zip directory, before decompressing."""
+    ratio_floor: int = 16 << 20
+    """Members up to this uncompressed size are exempt from ``max_ratio`` (small either way)."""
+
+    def __post_init__(self) -> None:
+        for name in ("max_array_bytes", "max_total_bytes", "max_header_bytes", "max_members", "max_ratio"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"ReadLimits.{name}: expected a positive integer, got {value!r}")
+
+
+DEFAULT_LIMITS = ReadLimits()
+
+
+def _describe_kinds(kinds: frozenset[str]) -> str:
+    return ", ".join(_KIND_NAMES.get(k, k) for k in sorted(kinds, key="biufU".find))
+
+
+def _check_dtype(dtype: np.dtype, where: str, kinds: frozenset[str]) -> None:
+    if dtype.hasobject:
+        raise ValueError(f"{where}: contains pickled objects, which are refused (allow_pickle=False)")
+    if dtype.fields is not None or dtype.subdtype is not None:
+        raise ValueError(
+            f"{where}: structured dtype {dtype} refused; expected a plain {_describe_kinds(kinds)} array"
+        )
+    if dtype.kind not in kinds:
+        raise ValueError(f"{where}: dtype {dtype} refused; expected a plain {_describe_kinds(kinds)} array")
+    if dtype.itemsize == 0:
+        raise ValueError(f"{where}: zero-size dtype {dtype} refused")
+
+
+def _read_header(f: IO[bytes], where: str, limits: ReadLimits) -> tuple[tuple[int, ...], bool, np.dtype]:
+    """Parse a ``.npy`` header with numpy's public API; return ``(shape, fortran_order, dtype)``."""
+    from numpy.lib import format as npy
+
+    magic = f.read(len(_NPY_MAGIC))
+    if magic != _NPY_MAGIC:
+        raise ValueError(
+            f"{where}: not a .npy file (bad header: expected the magic {_NPY_MAGIC!r}, got {magic[:8]!r})"
+        )
+    version = f.read(2)
+    if len(version) != 2:
+        raise ValueError(f"{where}: corrupt or truncated .npy file (ends inside the header)")
+    major, minor = version[0], version[1]
+    try:
+        if (major, minor) == (1, 0):
+            shape, fortran, dtype = npy.read_array_header_1_0(f, max_header_size=limits.max_header_bytes)
+        elif (major, minor) == (2, 0):
+            shape, fortran, dtype = npy.read_array_header_2_0(f, max_header_size=limits.max_header_bytes)
+        else:
+            raise ValueError(f"{where}: .npy format version {major}.{minor} refused (expected 1.0 or 2.0)")
+    except ValueError as e:
+        if str(e).startswith(where):
+            raise
+        text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        if "max_header_size" in text or "Header info length" in text:
+            text = f"header longer than {limits.max_header_bytes} bytes"
+        elif text.startswith("EOF"):
+            raise ValueError(f"{where}: corrupt or truncated .npy file (ends inside the header)") from None
+        raise ValueError(f"{where}: corrupt .npy header ({text[:200]})") from None
+    except (SyntaxError, TypeError, MemoryError, RecursionError, OverflowError) as e:
+        raise ValueError(f"{where}: corrupt .npy header ({type(e).__name__})") from None
+    return tuple(int(n) for n in shape), bool(fortran), np.dtype(dtype)
+
+
+def _read_array(
+    f: IO[bytes], where: str, limits: ReadLimits, kinds: frozenset[str], available: int, budget: list[int]
+) -> NDArray:
+    """Read one ``.npy`` stream holding ``available`` bytes in all (header included), within ``budget``."""
+    start = f.tell() if f.seekable() else None
+    shape, fortran, dtype = _read_header(f, where, limits)
+    header_bytes = (f.tell() - start) if start is not None else None
+    _check_dtype(dtype, where, kinds)
+    if any(n < 0 for n in shape):
+        raise ValueError(f"{where}: corrupt .npy header (negative dimension in shape {shape})")
+    count = math.prod(shape)
+    nbytes = count * dtype.itemsize
+    if nbytes > limits.max_array_bytes:
+        raise ValueError(
+            f"{where}: header declares shape {shape} of {dtype} ({nbytes:,} bytes), more than the "
+            f"{limits.max_array_bytes:,}-byte limit of one array"
+        )
+    if nbytes > budget[0]:
+        raise ValueError(
+            f"{where}: header declares {nbytes:,} bytes, more than the {limits.max_total_bytes:,} bytes "
+            "allowed for all arrays of one file"
+        )
+    if header_bytes is not None and header_bytes + nbytes != available:
+        what = "truncated" if header_bytes + nbytes > available else "has extra data after the array"
+        raise ValueError(
+            f"{where}: corrupt or truncated .npy file ({what}: the header declares {nbytes:,} bytes of "
+            f"data, the file holds {available - header_bytes:,})"
+        )
+    budget[0] -= nbytes
+    flat = np.empty(count, dtype=dtype)
+    raw = memoryview(flat.view(np.uint8)) if count else memoryview(b"")
+    pos = 0
+    while pos < nbytes:
+        got = f.readinto(raw[pos : pos + _CHUNK])  # type: ignore[attr-defined]
+        if not got:
+            raise ValueError(
+                f"{where}: corrupt or truncated .npy file (the header declares {nbytes:,} bytes of data, "
+                f"it ends after {pos:,})"
+            )
+        pos += got
+    if f.read(1):
+        raise ValueError(
+            f"{where}: corrupt .npy file (extra data after the {nbytes:,} bytes its header declares)"
+        )
+    if dtype.kind == "b":
+        flat = flat.view(np.uint8) != 0  # any nonzero byte is True, as numpy's own casts read it
+    elif not dtype.isnative:
+        flat = flat.astype(dtype.newbyteorder("="))
+    return flat.reshape(shape, order="F" if fortran else "C")
+
+
+def read_npy(
+    path: str | os.PathLike[str],
+    *,
+    limits: ReadLimits = DEFAULT_LIMITS,
+    kinds: frozenset[str] = ALLOWED_KINDS,
+) -> NDArray:
+    """Read one ``.npy`` file safely: no pickles, a parsed and bounded header, only ``kinds`` dtypes,
+    shape × itemsize checked against ``limits`` and against the file size before reading.
+
+    Raises:
+        ValueError: naming the file and what was expected (missing, empty, not ``.npy``, a bad or too
+            long header, a refused dtype, too large, truncated, extra data).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: file not found")
+    try:
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            if size == 0:
+                raise ValueError(f"{path}: empty file, expected a .npy array")
+            head = f.read(4)
+            if head in (_ZIP_MAGIC, _EMPTY_ZIP_MAGIC):
+                raise ValueError(f"{path}: not a .npy file (it is a zip archive, e.g. an .npz)")
+            f.seek(0)
+            return _read_array(f, str(path), limits, kinds, size, [limits.max_total_bytes])
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read ({e.strerror or e})") from None
+
+
+def read_npz(
+    path: str | os.PathLike[str],
+    *,
+    limits: ReadLimits = DEFAULT_LIMITS,
+    kinds: frozenset[str] = ALLOWED_KINDS,
+) -> dict[str, NDArray]:
+    """All arrays of an ``.npz`` archive, read safely: every member must be a real ``.npy`` (checked as
+    :func:`read_npy`), stored or deflated, not encrypted, unique; declared sizes and compression
+    ratios are checked from the zip directory before decompressing, and decompression stops at the
+    declared size.
+
+    Returns:
+        ``{key: array}`` with keys as :func:`numpy.savez` names them (member name without ``.npy``).
+
+    Raises:
+        ValueError: naming the file, the member and what was expected.
+    """
+    import zipfile
+    import zlib
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: file not found")
+    try:
+        with open(path, "rb") as f:
+            magic = f.read(4)
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read ({e.strerror or e})") from None
+    if not magic:
+        raise ValueError(f"{path}: empty file, expected an .npz archive")
+    if magic not in (_ZIP_MAGIC, _EMPTY_ZIP_MAGIC):
+        what = "a single .npy array" if magic == _NPY_MAGIC[:4] else "unknown content"
+        raise ValueError(f"{path}: not an .npz archive ({what})")
+    try:
+        zf = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, NotImplementedError) as e:
+        raise ValueError(f"{path}: corrupt or truncated .npz file ({type(e).__name__}: {e})") from None
+    out: dict[str, NDArray] = {}
+    with zf:
+        infos = zf.infolist()
+        if len(infos) > limits.max_members:
+            raise ValueError(f"{path}: {len(infos)} members, more than the limit of {limits.max_members}")
+        declared = 0
+        for info in infos:
+            where = f"{path}: member {info.filename!r}"
+            if info.is_dir() or not info.filename.endswith(".npy"):
+                raise ValueError(f"{where}: not a .npy array (expected <key>.npy members only)")
+            if info.flag_bits & 0x1:
+                raise ValueError(f"{where}: encrypted members are refused")
+            if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+                raise ValueError(
+                    f"{where}: compression method {info.compress_type} refused (expected stored or deflated)"
+                )
+            key = info.filename[: -len(".npy")]
+            if key in out:
+                raise ValueError(f"{where}: appears twice in the archive")
+            out[key] = np.empty(0)  # placeholder: marks the name as seen
+            declared += info.file_size
+            if info.file_size > limits.max_array_bytes + limits.max_header_bytes + 16:
+                raise ValueError(
+                    f"{where}: declares {info.file_size:,} bytes uncompressed, more than the "
+                    f"{limits.max_array_bytes:,}-byte limit of one array"
+                )
+            if declared > limits.max_total_bytes + len(infos) * (limits.max_header_bytes + 16):
+                raise ValueError(
+                    f"{where}: the members declare {declared:,} bytes uncompressed in all, more than the "
+                    f"{limits.max_total_bytes:,}-byte limit of one file"
+                )
+            if (
+                info.compress_type == zipfile.ZIP_DEFLATED
+                and info.file_size > limits.ratio_floor
+                and info.file_size > limits.max_ratio * max(info.compress_size, 1)
+            ):
+                raise ValueError(
+                    f"{where}: compression ratio {info.file_size / max(info.compress_size, 1):,.0f}:1 "
+                    f"({info.file_size:,} bytes from {info.compress_size:,}) is above the limit of "
+                    f"{limits.max_ratio}:1 (a zip bomb?)"
+                )
+        budget = [limits.max_total_bytes]
+        for info in infos:
+            where = f"{path}: member {info.filename!r}"
+            try:
+                with zf.open(info) as member:
+                    arr = _read_member(member, where, limits, kinds, info.file_size, budget)
+            except ValueError:
+                raise
+            except (
+                zipfile.BadZipFile,
+                zlib.error,
+                EOFError,
+                OSError,
+                RuntimeError,
+                NotImplementedError,
+            ) as e:
+                raise ValueError(
+                    f"{where}: corrupt or truncated .npz file ({type(e).__name__}: {e})"
+                ) from None
+            out[info.filename[: -len(".npy")]] = arr
+    return out
+
+
+def _read_member(
+    member: IO[bytes], where: str, limits: ReadLimits, kinds: frozenset[str], size: int, budget: list[int]
+) -> NDArray:
+    # A zip member stream is not seekable: count the header bytes as they are read.
+    counting = _CountingReader(member)
+    arr = _read_array(counting, where, limits, kinds, size, budget)  # type: ignore[arg-type]
+    if counting.count != size:
+        raise ValueError(
+            f"{where}: corrupt .npz member (the zip directory declares {size:,} bytes, the member holds "
+            f"{counting.count:,})"
+        )
+    return arr
+
+
+class _CountingReader:
+    """A read-only stream over ``raw`` that counts the bytes read (and so knows its position)."""
+
+    def __init__(self, raw: IO[bytes]) -> None:
+        self.raw, self.count = raw, 0
+
+    def read(self, n: int = -1) -> bytes:
+        data = self.raw.read(n)
+        self.count += len(data)
+        return data
+
+    def readinto(self, buf: memoryview) -> int:
+        data = self.raw.read(len(buf))
+        buf[: len(data)] = data
+        self.count += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self.count
+
+    def seekable(self) -> bool:
+        return True
+
+
+# --------------------------------------------------------------------------- checks of read values
+
+
+def check_int_range(arr: NDArray, where: str, low: int, high: int) -> NDArray[np.int64]:
+    """Check that ``arr`` holds integers in ``[low, high]`` — compared in the array's own dtype, before
+    any cast — and return them as int64.
+
+    Any integer dtype (int8 … uint64) is accepted; bool and float arrays are refused (ids are
+    integers), as are values that an int64 cast would wrap (uint64 ≥ 2**63).
+
+    Raises:
+        ValueError: naming ``where``, the first offending index and its value.
+    """
+    arr = np.asarray(arr)
+    if arr.dtype.kind not in "iu":
+        raise ValueError(f"{where}: expected integers, got dtype {arr.dtype}")
+    low, high = int(low), min(int(high), int(np.iinfo(np.int64).max))
+    if arr.size:
+        info = np.iinfo(arr.dtype)
+        lo_v, hi_v = int(arr.min()), int(arr.max())  # exact, in the array's own dtype
+        if lo_v < low or hi_v > high:
+            bad = np.zeros(arr.shape, dtype=bool)
+            if low > info.max:
+                bad[...] = True
+            elif low > info.min:
+                bad |= arr < arr.dtype.type(low)
+            if high < info.min:
+                bad[...] = True
+            elif high < info.max:
+                bad |= arr > arr.dtype.type(high)
+            idx = tuple(int(i) for i in np.argwhere(bad)[0])
+            at = idx[0] if len(idx) == 1 else idx
+            raise ValueError(
+                f"{where}: expected integers in [{low}, {high}], found {int(arr[idx])} at index {at}"
+            )
+    return arr.astype(np.int64)
+
+
+MAX_JSON_CHARS = 1 << 20
+"""Longest JSON text :func:`loads_json` parses (1 Mi characters)."""
+MAX_JSON_DEPTH = 64
+"""Deepest nesting of arrays/objects :func:`loads_json` parses."""
+
+
+def loads_json(
+    text: str, where: str, *, max_chars: int = MAX_JSON_CHARS, max_depth: int = MAX_JSON_DEPTH
+) -> Any:
+    """``json.loads`` with the size and nesting depth bounded first (no ``RecursionError``, no giant
+    parse), NaN/Infinity refused.
+
+    Raises:
+        ValueError: naming ``where`` and what was wrong.
+    """
+    if not isinstance(text, str):
+        raise ValueError(f"{where}: expected JSON text, got {type(text).__name__}")
+    if len(text) > max_chars:
+        raise ValueError(
+            f"{where}: JSON text of {len(text):,} characters, more than the limit of {max_chars:,}"
+        )
+    depth = json_depth(text)
+    if depth > max_depth:
+        raise ValueError(f"{where}: JSON nested {depth} levels deep, more than the limit of {max_depth}")
+
+    def refuse(token: str) -> Any:
+        raise ValueError(f"{token} is not valid JSON")
+
+    try:
+        return json.loads(text, parse_constant=refuse)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{where}: not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
+    except (ValueError, RecursionError) as e:
+        raise ValueError(f"{where}: not valid JSON ({e})") from None
+
+
+def json_depth(text: str) -> int:
+    """The deepest nesting of ``[``/``{`` in JSON ``text``, ignoring brackets inside strings (vectorised)."""
+    import re
+
+    # Remove string literals (escapes included), then count brackets with a running sum.
+    bare = re.sub(r'"(?:[^"\\]|\\.)*"?', "", text)
+    codes = np.frombuffer(bare.encode("utf-8", "replace"), dtype=np.uint8)
+    step = np.zeros(codes.shape, dtype=np.int64)
+    step[(codes == ord("[")) | (codes == ord("{"))] = 1
+    step[(codes == ord("]")) | (codes == ord("}"))] = -1
+    return int(np.cumsum(step).max(initial=0))
+
+
+def read_json(
+    path: str | os.PathLike[str], *, max_chars: int = MAX_JSON_CHARS, max_depth: int = MAX_JSON_DEPTH
+) -> Any:
+    """Read a JSON file with :func:`loads_json`'s bounds; ``ValueError`` naming the file on any failure."""
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        if size > 4 * max_chars:
+            raise ValueError(
+                f"{path}: {size:,} bytes, more than a JSON file of {max_chars:,} characters can be"
+            )
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read ({e.strerror or e})") from None
+    return loads_json(text, str(path), max_chars=max_chars, max_depth=max_depth)

@@ -14,9 +14,11 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from rlhf.io import check_int_range
 from rlhf.planning import Transition, _as_transition
 
 DEFAULT_SEGMENT_LENGTH = 3
+_INT64_MAX = int(np.iinfo(np.int64).max)
 
 
 def _readonly(a: NDArray) -> NDArray:
@@ -50,8 +52,9 @@ class Segments:
         for name, arr in (("states", states), ("actions", actions)):
             if arr.size and not np.issubdtype(arr.dtype, np.integer):
                 raise ValueError(f"Segments: {name} must be integers, got dtype {arr.dtype}")
-            if arr.size and arr.min() < 0:
-                raise ValueError(f"Segments: {name} must be non-negative, found {arr.min()}")
+        # Range-checked in their own dtype before the int64 cast (a uint64 >= 2**63 would wrap).
+        states = check_int_range(states, "Segments: states", 0, _INT64_MAX) if states.size else states
+        actions = check_int_range(actions, "Segments: actions", 0, _INT64_MAX) if actions.size else actions
         object.__setattr__(self, "states", _readonly(states.astype(np.int64)))
         object.__setattr__(self, "actions", _readonly(actions.astype(np.int64)))
 
