@@ -4,7 +4,7 @@ One *advantage cell* learns Â* (a free ``(S, A)`` table, partial-return form, :
 from regret-labelled preferences on one MDP and scores its three uses (greedy Â*, Â* as reward,
 shifted Â* as reward; :mod:`rlhf.experiments.advantage`). ``absorbing`` and ``advantage-vs-reward``
 run the same cell function, so a cell with absorbing transitions included is the same work in both
-(and reused if both commands write to one run folder).
+(each command keeps its own run folder: one command's folder is refused to the other).
 
 The three commands also share their common flags (:class:`MdpFlags`, :class:`RunFlags`,
 :class:`AdvantageArgs`), config.json (:func:`run_config`) and the run-and-write-outputs step
@@ -22,13 +22,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rlhf.experiments.advantage import ADVANTAGE_USES, max_advantage, score_advantage
-from rlhf.experiments.runner import run_cells
+from rlhf.experiments.runner import run_cells, run_folder
 from rlhf.io import write_json
 from rlhf_commands._learn import cell_dataset_seed, stable_seed
 from rlhf_commands._mdps import build_mdp, evaluator_for, folder_specs, generator_specs
+from rlhf_commands._run import pick
 
 LABEL_KINDS: tuple[str, ...] = ("noiseless", "stochastic")
 DEFAULT_SIZES: tuple[int, ...] = (300, 1000, 3000, 10000, 30000, 100000)
+DEFAULT_N_MDPS = 90
 ADVANTAGE_CELL_VERSION = 2
 """Bump when the meaning of an advantage cell changes, so old records are not reused.
 
@@ -52,24 +54,26 @@ USE_LABELS: dict[str, str] = {
 class MdpFlags:
     """Which MDPs an Â* experiment runs on."""
 
-    n_mdps: int = 90
-    """Number of generated random MDPs (board seeds --seed, --seed + 1, …); ignored with --mdps."""
+    n_mdps: int | None = None
+    """Number of generated random MDPs (board seeds --seed, --seed + 1, …; default 90, fewer with
+    --quick); ignored with --mdps."""
     seed: int = 0
     """First board seed, and the seed of every dataset draw and learner initialisation."""
     mdps: Path | None = None
     """Folder of MDP JSON files (e.g. ../shared/data/reference_mdps) instead of generated boards."""
     mdp_limit: int | None = None
-    """Use only the first N MDPs of --mdps."""
+    """Use only the first N MDPs of --mdps (default all; as many as --quick's MDPs with --quick)."""
 
 
 @dataclass
 class DatasetFlags:
     """The preference datasets and the Â* learner of ``absorbing`` and ``advantage-vs-reward``."""
 
-    sizes: tuple[int, ...] = DEFAULT_SIZES
-    """Dataset sizes (number of preference pairs)."""
-    labels: tuple[Literal["noiseless", "stochastic"], ...] = ("noiseless", "stochastic")
-    """Kinds of synthetic regret labels."""
+    sizes: tuple[int, ...] | None = None
+    """Dataset sizes (number of preference pairs; default 300 1000 3000 10000 30000 100000, smaller
+    with --quick)."""
+    labels: tuple[Literal["noiseless", "stochastic"], ...] | None = None
+    """Kinds of synthetic regret labels (default noiseless stochastic; noiseless with --quick)."""
     n_steps: int | None = None
     """Optimisation steps of the Â* learner (default: AdvantageLearner's, 1000 full-batch Adam steps)."""
     learning_rate: float | None = None
@@ -91,7 +95,7 @@ class RunFlags:
     workers: int | None = None
     """Parallel workers (default: all CPUs)."""
     quick: bool = False
-    """A small version for tests and CI."""
+    """A small version for tests and CI (flags given explicitly win)."""
     progress: bool = True
     """Show a progress bar."""
 
@@ -109,11 +113,13 @@ def mdp_specs(n_mdps: int, seed: int, mdps: Path | None, mdp_limit: int | None) 
 
 
 def quick_specs(args: MdpFlags, quick: bool, quick_n_mdps: int) -> list[dict[str, Any]]:
-    """:func:`mdp_specs` of the flags; with ``quick`` at most ``quick_n_mdps`` MDPs (unless --mdp-limit)."""
-    if not quick:
-        return mdp_specs(args.n_mdps, args.seed, args.mdps, args.mdp_limit)
-    limit = args.mdp_limit if args.mdp_limit is not None else quick_n_mdps
-    return mdp_specs(min(args.n_mdps, quick_n_mdps), args.seed, args.mdps, limit)
+    """:func:`mdp_specs` of the flags; with ``quick`` ``quick_n_mdps`` MDPs unless --n-mdps / --mdp-limit
+    say otherwise."""
+    n_mdps = pick(args.n_mdps, quick, default=DEFAULT_N_MDPS, quick_default=quick_n_mdps)
+    if n_mdps < 1:
+        raise ValueError(f"--n-mdps: expected at least 1, got {n_mdps}")
+    limit = pick(args.mdp_limit, quick, default=None, quick_default=quick_n_mdps)
+    return mdp_specs(n_mdps, args.seed, args.mdps, limit)
 
 
 def run_config(
@@ -145,18 +151,16 @@ def resolve_advantage_run(
     """Validate the flags and list the advantage cells: every (MDP, size, labels, include_absorbing in arms).
 
     ``--quick`` uses ``quick_n_mdps`` MDPs, ``quick_sizes``, noiseless labels and ``quick_n_steps``
-    learner steps (unless --n-steps is given).
+    learner steps, each unless the flag is given explicitly.
 
     Returns:
         ``(specs, cells, out, config)``.
     """
     labels: tuple[str, ...]
     n_steps: int | None
-    if args.quick:
-        sizes, labels = quick_sizes, ("noiseless",)
-        n_steps = quick_n_steps if args.n_steps is None else args.n_steps
-    else:
-        sizes, labels, n_steps = args.sizes, args.labels, args.n_steps
+    sizes = pick(args.sizes, args.quick, default=DEFAULT_SIZES, quick_default=quick_sizes)
+    labels = pick(args.labels, args.quick, default=LABEL_KINDS, quick_default=("noiseless",))
+    n_steps = pick(args.n_steps, args.quick, default=None, quick_default=quick_n_steps)
     sizes = check_common(sizes, labels, args.gamma)
     if n_steps is not None and n_steps < 1:
         raise ValueError(f"--n-steps: expected at least 1 step, got {n_steps}")
@@ -354,8 +358,36 @@ def run_and_report(
         0 (the exit code).
     """
     specs, cells, out, config = resolved
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "config.json", config)
+    with run_folder(out, experiment) as folder:
+        folder.write_config(config)
+        return _run_and_report(
+            args,
+            experiment,
+            specs,
+            cells,
+            out,
+            cell_fn,
+            summarize,
+            compute_seconds,
+            plots,
+            summary_text,
+            figures,
+        )
+
+
+def _run_and_report(
+    args: RunFlags,
+    experiment: str,
+    specs: list[dict[str, Any]],
+    cells: list[dict[str, Any]],
+    out: Path,
+    cell_fn: Callable[[Mapping[str, Any]], dict[str, Any]],
+    summarize: Callable[[list[dict[str, Any]], list[dict[str, Any]]], dict[str, Any]],
+    compute_seconds: Callable[[list[dict[str, Any]]], float],
+    plots: Callable[[Path, list[dict[str, Any]], list[dict[str, Any]], dict[str, Any]], None],
+    summary_text: Callable[[dict[str, Any], int, float], str],
+    figures: Sequence[str],
+) -> int:
     t0 = time.perf_counter()
     results = run_cells(
         cells,

@@ -25,12 +25,13 @@ from typing import Any, Literal, Mapping
 
 import numpy as np
 
-from rlhf.experiments.runner import run_cells
+from rlhf.experiments.runner import run_cells, run_folder
 from rlhf.experiments.stats import summarize_scaled_returns, wilcoxon_paired
 from rlhf.io import atomic_open, write_json
 from rlhf.plotting import pyplot, save_figure
 from rlhf_commands._learn import MODELS, code_version, learn_reward, stable_seed
 from rlhf_commands._mdps import HUMAN_DATA, build_mdp, delivery_spec, evaluator_for, policy_set_for
+from rlhf_commands._run import pick
 from rlhf_commands.sweep import MODEL_STYLE
 
 #: Thesis names of the published conditions (SPEC §8).
@@ -42,6 +43,7 @@ THESIS_NAMES: dict[str, str] = {
 FIG6_CONDITION = "Privileged-Control"
 DEFAULT_PARTITIONS: tuple[int, ...] = (1, 2, 5, 10, 20)
 QUICK_PARTITIONS: tuple[int, ...] = (1, 2)
+DEFAULT_SEEDS: tuple[int, ...] = tuple(range(10))
 CELL_VERSION = 1
 
 
@@ -54,10 +56,10 @@ class Args:
     """Folder with <C>_full_filtered_segment_pairs.npy and <C>_full_filtered_Y.npy per condition."""
     conditions: tuple[str, ...] = ()
     """Conditions to use (default: every condition found in --data)."""
-    partitions: tuple[int, ...] = DEFAULT_PARTITIONS
-    """Numbers of partitions k; each run learns from ⌊n/k⌋ pairs."""
-    seeds: tuple[int, ...] = tuple(range(10))
-    """Shuffle seeds."""
+    partitions: tuple[int, ...] | None = None
+    """Numbers of partitions k; each run learns from ⌊n/k⌋ pairs (default 1 2 5 10 20; 1 2 with --quick)."""
+    seeds: tuple[int, ...] | None = None
+    """Shuffle seeds (default 0 … 9; 0 with --quick)."""
     partition_base: Literal["min", "own"] = "min"
     """n in ⌊n/k⌋: the smallest condition's size (the reference, equal data per condition) or each
     condition's own size."""
@@ -74,7 +76,7 @@ class Args:
     workers: int | None = None
     """Parallel workers (default: all CPUs)."""
     quick: bool = False
-    """A small version for tests and CI: partitions 1 and 2, seed 0."""
+    """A small version for tests and CI: partitions 1 and 2, seed 0 (flags given explicitly win)."""
     progress: bool = True
     """Show a progress bar."""
 
@@ -154,8 +156,10 @@ def _resolve(args: Args) -> tuple[list[str], dict[str, int], tuple[int, ...], tu
     missing = [c for c in conditions if c not in found]
     if missing:
         raise ValueError(f"--conditions: {', '.join(missing)} not in {args.data} (found: {', '.join(found)})")
-    partitions = QUICK_PARTITIONS if args.quick else tuple(args.partitions)
-    seeds = (0,) if args.quick else tuple(args.seeds)
+    partitions = tuple(
+        pick(args.partitions, args.quick, default=DEFAULT_PARTITIONS, quick_default=QUICK_PARTITIONS)
+    )
+    seeds = tuple(pick(args.seeds, args.quick, default=DEFAULT_SEEDS, quick_default=(0,)))
     if not partitions or any(k < 1 for k in partitions):
         raise ValueError(f"--partitions: expected positive numbers of partitions, got {list(partitions)}")
     if not seeds:
@@ -356,8 +360,21 @@ def run(args: Args) -> int:
             "code": code_version(),
         },
     }
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "config.json", config)
+    with run_folder(out, "human") as folder:
+        folder.write_config(config)
+        return _run(args, out, conditions, sizes, partitions, seeds, cells, config)
+
+
+def _run(
+    args: Args,
+    out: Path,
+    conditions: list[str],
+    sizes: dict[str, int],
+    partitions: tuple[int, ...],
+    seeds: tuple[int, ...],
+    cells: list[dict[str, Any]],
+    config: dict[str, Any],
+) -> int:
     t0 = time.perf_counter()
     results = run_cells(
         cells,

@@ -5,14 +5,14 @@ For every condition found in ``--data`` — the published human format
 (:meth:`rlhf.datasets.PreferenceDataset.save`; condition = metadata ``"condition"``, else the file
 stem) — prints and writes the k-fold cross-validated cross-entropy of the uninformed, partial-return
 and regret models under the board's true reward (see :mod:`rlhf.likelihood`).
-All data are read and checked before anything is written.
+The run folder is checked first (another command's ``--out`` is refused, a live run's too); all
+data are then read and checked before ``results.json`` is written.
 """
 
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -21,10 +21,12 @@ import numpy as np
 from delivery_env import Board, compile_board, delivery_task
 from delivery_env.mdp import DeliveryMDP
 from rlhf.datasets import PreferenceDataset
+from rlhf.experiments.runner import check_run_folder, run_folder
 from rlhf.human import find_human_conditions, load_human_condition, pairs_path, unpaired_human_files
-from rlhf.io import write_json
+from rlhf.io import read_json, write_json
 from rlhf.labelers import SegmentStatistics
 from rlhf.likelihood import likelihood_analysis
+from rlhf_commands._mdps import HUMAN_DATA
 
 
 @dataclass
@@ -32,11 +34,11 @@ class Args:
     """Held-out cross-entropy of the uninformed, partial-return and regret preference models (thesis
     Tables 1–2) on every condition in a folder."""
 
-    data: Path
+    data: Path = HUMAN_DATA
     """Folder with human-format files (<C>_full_filtered_segment_pairs.npy + <C>_full_filtered_Y.npy)
-    and/or *.npz preference datasets."""
-    out: Path
-    """Output folder; results.json is written there."""
+    and/or *.npz preference datasets (default: the published human data, ../shared/data/human)."""
+    out: Path = Path("runs/likelihood")
+    """Run folder; config.json and results.json are written there."""
     folds: int = 10
     """Number of cross-validation folds (β is refit on each training split)."""
     seed: int = 0
@@ -54,7 +56,7 @@ def _load_mdp(board_path: Path | None) -> tuple[DeliveryMDP, str]:
     board = Board.load(board_path)
     weights = None
     if board_path.suffix == ".json":
-        data = json.loads(board_path.read_text())  # valid JSON: Board.load has read it
+        data = read_json(board_path)  # valid JSON: Board.load has read it; bounded all the same
         if isinstance(data, dict) and "reward_weights" in data:
             try:
                 weights = np.asarray(data["reward_weights"], dtype=np.float64)
@@ -119,6 +121,8 @@ def run(args: Args) -> int:
         raise ValueError(f"--folds must be at least 2, got {args.folds}")
     if not (0.0 <= args.gamma <= 1.0):
         raise ValueError(f"--gamma must be in [0, 1], got {args.gamma}")
+    # --out first (writing nothing), then every input, then the folder is claimed and the table computed.
+    check_run_folder(Path(args.out), "likelihood")
     mdp, board_name = _load_mdp(args.board)
     conditions = load_conditions(Path(args.data), mdp)
     for cond, (ds, src) in conditions.items():
@@ -129,6 +133,19 @@ def run(args: Args) -> int:
     stats = SegmentStatistics.from_mdp(mdp, gamma=args.gamma)
     if not stats.converged:
         raise ValueError(f"value iteration did not converge on board {board_name!r} at gamma={args.gamma}")
+    with run_folder(Path(args.out), "likelihood") as folder:
+        folder.write_config({key: (str(v) if isinstance(v, Path) else v) for key, v in asdict(args).items()})
+        return _report(args, folder.path, mdp, board_name, conditions, stats)
+
+
+def _report(
+    args: Args,
+    out_dir: Path,
+    mdp: DeliveryMDP,
+    board_name: str,
+    conditions: dict[str, tuple[PreferenceDataset, str]],
+    stats: SegmentStatistics,
+) -> int:
 
     results: dict[str, Any] = {}
     for cond, (ds, src) in conditions.items():
@@ -158,6 +175,6 @@ def run(args: Args) -> int:
             "uninformed": math.log(2.0),
         },
     }
-    write_json(Path(args.out) / "results.json", out)
-    print(f"wrote {Path(args.out) / 'results.json'}")
+    write_json(out_dir / "results.json", out)
+    print(f"wrote {out_dir / 'results.json'}")
     return 0

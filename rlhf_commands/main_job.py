@@ -33,6 +33,10 @@ The run folder (``--out``, default ``runs/<name>/``, name default ``main-seed<se
 tables, Q tables), ``dataset.npz``, ``tensorboard/<method>/`` (events + ``progress.csv``) and
 ``timing.json``. Everything in ``results.json`` is a function of the flags: the same ``--seed`` gives
 the same file (run times live in ``timing.json``).
+
+The folder belongs to this command (another command's ``--out`` is refused) and is locked while the
+job runs. Each finished learner and RL run is kept in ``phases/`` keyed by the flags, so a rerun after
+Ctrl-C (or a crash) resumes with the phases not yet done and writes the same ``results.json``.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ import math
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -55,6 +60,7 @@ import delivery_env  # noqa: F401  (registers the env ids)
 from delivery_env import delivery_task
 from delivery_env.mdp import DeliveryMDP
 from rlhf.callbacks import PolicyEvaluationCallback, area_above_curve
+from rlhf.experiments.runner import PhaseCache, RunInterrupted, run_folder
 from rlhf.io import write_json, write_npz
 from rlhf.labelers import make_synthetic_dataset
 from rlhf.learners import AdvantageLearner, PartialReturnLearner, RegretLearner
@@ -66,6 +72,8 @@ from rlhf.sb3_agents import train_sb3
 from rlhf.wrappers import LearnedRewardWrapper, shift_advantage
 
 ENV_ID = "delivery_env/Delivery-v0"
+PHASES_VERSION = 1
+"""Bump when the meaning of a stored phase changes, so old ``phases/`` records are not reused."""
 
 LABELS = {
     "greedy_advantage": "greedy Â* (0 env steps)",
@@ -125,7 +133,8 @@ class Args:
     name: str | None = None
     """Run name; default main-seed<seed>."""
     out: Path | None = None
-    """Run folder; default runs/<name>/. Existing artefacts there are overwritten."""
+    """Run folder; default runs/<name>/. A rerun with the same flags resumes (finished phases are kept
+    in phases/); another command's run folder is refused."""
     progress: bool = True
     """Show progress bars (on stderr) for the long phases."""
 
@@ -163,14 +172,28 @@ def _logger(folder: Path):  # type: ignore[no-untyped-def]
     return configure(str(folder), ["tensorboard", "csv"])
 
 
-class _Phase:
-    """Prints a phase header and records its wall time."""
+_RL_RUNS: tuple[tuple[str, str, str], ...] = (
+    ("q_learning_true_reward", "true reward", "true_reward"),
+    ("q_learning_regret_reward", "r̂ (regret)", "regret_reward"),
+    ("q_learning_advantage_as_reward", "Â* as reward", "advantage_as_reward"),
+    ("q_learning_shifted_advantage", "shifted Â*", "shifted_advantage"),
+    ("q_learning_true_advantage", "the true A* (planning) as reward", "true_advantage"),
+)
+"""The Q-learning runs: (method key, description, reward)."""
 
-    def __init__(self, timing: dict[str, float], name: str, text: str) -> None:
+
+class _Phase:
+    """Prints a phase header (saying when the phase is reused from an earlier run) and records its wall time."""
+
+    def __init__(
+        self, timing: dict[str, float], name: str, text: str, cache: PhaseCache | None = None
+    ) -> None:
         self.timing, self.name, self.text = timing, name, text
+        self.reused = cache is not None and cache.stored(name)
 
     def __enter__(self) -> _Phase:
-        print(f"[{self.name}] {self.text}", flush=True)
+        note = " (kept from an earlier run)" if self.reused else ""
+        print(f"[{self.name}] {self.text}{note}", flush=True)
         self.start = time.perf_counter()
         return self
 
@@ -178,31 +201,50 @@ class _Phase:
         self.timing[self.name] = round(time.perf_counter() - self.start, 3)
 
 
+def _phase_names(args: Args) -> list[str]:
+    """The cached phases of a run with these flags, in order."""
+    names = ["learn_advantage", "learn_regret_reward", "learn_partial_return_reward"]
+    if args.rl_steps > 0:
+        names += [key for key, _, _ in _RL_RUNS]
+    if args.sb3_algorithm != "none" and args.sb3_steps > 0:
+        names.append(f"{args.sb3_algorithm}_regret_reward")
+    return names
+
+
 def run(args: Args) -> int:
     _check(args)
     name = args.name or f"main-seed{args.seed}"
     out = Path(args.out) if args.out is not None else Path("runs") / name
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out}: exists and is not a directory")
-    out.mkdir(parents=True, exist_ok=True)
-    if (out / "tensorboard").exists():
-        shutil.rmtree(out / "tensorboard")
-    # A previous run's results must not sit beside this run's config.json if this run fails.
-    for stale in ("results.json", "timing.json"):
-        (out / stale).unlink(missing_ok=True)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # reproducible reductions, and polite on a shared machine
-    try:
-        return _run(args, name, out)
-    finally:
-        torch.set_num_threads(threads)
+    with run_folder(out, "main") as folder:
+        # A previous run's results must not sit beside this run's config.json if this run fails.
+        for stale in ("results.json", "timing.json"):
+            (out / stale).unlink(missing_ok=True)
+        folder.write_config({"name": name, **asdict(args), "out": str(out), "env_id": ENV_ID})
+        settings = {k: v for k, v in asdict(args).items() if k not in ("name", "out", "progress")}
+        cache = PhaseCache(out, {**settings, "env_id": ENV_ID}, version=PHASES_VERSION)
+        names = _phase_names(args)
+        stored = [n for n in names if cache.stored(n)]
+        if stored:
+            print(
+                f"resuming: {len(stored)} of {len(names)} phases already done in {out}",
+                file=sys.stderr,
+                flush=True,
+            )
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # reproducible reductions, and polite on a shared machine
+        try:
+            return _run(args, name, out, cache)
+        except KeyboardInterrupt as e:
+            if isinstance(e, RunInterrupted):
+                raise
+            raise cache.interrupted(len(names), e) from None
+        finally:
+            torch.set_num_threads(threads)
 
 
-def _run(args: Args, name: str, out: Path) -> int:
+def _run(args: Args, name: str, out: Path, cache: PhaseCache) -> int:
     t_start = time.perf_counter()
     timing: dict[str, float] = {}
-    config = {"command": "main", "name": name, **asdict(args), "out": str(out), "env_id": ENV_ID}
-    write_json(out / "config.json", config)
 
     env = gym.make(ENV_ID)
     mdp: DeliveryMDP = env.unwrapped.mdp  # type: ignore[attr-defined]
@@ -229,38 +271,54 @@ def _run(args: Args, name: str, out: Path) -> int:
     # ---------------------------------------------------------------- learning
     learn_info: dict[str, Any] = {}
 
-    def fit(cls: Any, key: str, n_steps: int | None, folder: str, **kwargs: Any) -> Any:
-        learner = cls(
-            mdp,
-            n_steps=n_steps,
-            learning_rate=args.learning_rate,
-            seed=args.seed,
-            device="cpu",
-            logger=_logger(tb / folder),
-            **kwargs,
-        ).learn(dataset)
-        learn_info[key] = {"loss": learner.loss(dataset), "accuracy": learner.accuracy(dataset)}
-        return learner
+    def fit(cls: Any, n_steps: int | None, folder: str, **kwargs: Any) -> Callable[[], dict[str, Any]]:
+        def phase() -> dict[str, Any]:
+            _fresh(tb / folder)
+            learner = cls(
+                mdp,
+                n_steps=n_steps,
+                learning_rate=args.learning_rate,
+                seed=args.seed,
+                device="cpu",
+                logger=_logger(tb / folder),
+                **kwargs,
+            ).learn(dataset)
+            result: dict[str, Any] = {"loss": learner.loss(dataset), "accuracy": learner.accuracy(dataset)}
+            if cls is AdvantageLearner:
+                result["table"] = np.asarray(learner.advantage_table)
+            else:
+                result["weights"] = np.asarray(learner.weights)
+                result["reward_matrix"] = np.asarray(learner.reward_matrix)
+            return result
 
-    with _Phase(timing, "learn_advantage", "Â* (partial-return form, tabular)"):
-        adv_learner = fit(AdvantageLearner, "advantage", args.advantage_steps, "learn_advantage")
-        advantage = np.asarray(adv_learner.advantage_table)
-    with _Phase(timing, "learn_regret_reward", f"r̂ with the regret model ({args.regret_method})"):
-        regret = fit(
-            RegretLearner,
-            "regret_reward",
-            args.reward_steps,
+        return phase
+
+    with _Phase(timing, "learn_advantage", "Â* (partial-return form, tabular)", cache):
+        fitted = cache.run("learn_advantage", fit(AdvantageLearner, args.advantage_steps, "learn_advantage"))
+        advantage = fitted["table"]
+        learn_info["advantage"] = {"loss": fitted["loss"], "accuracy": fitted["accuracy"]}
+    with _Phase(timing, "learn_regret_reward", f"r̂ with the regret model ({args.regret_method})", cache):
+        fitted = cache.run(
             "learn_regret_reward",
-            method=args.regret_method,
+            fit(RegretLearner, args.reward_steps, "learn_regret_reward", method=args.regret_method),
         )
-        regret_w, regret_r = np.asarray(regret.weights), np.asarray(regret.reward_matrix)
-        learn_info["regret_reward"]["weights"] = regret_w.tolist()
-    with _Phase(timing, "learn_partial_return_reward", "r̂ with the partial-return model"):
-        partial = fit(
-            PartialReturnLearner, "partial_return_reward", args.reward_steps, "learn_partial_return"
+        regret_w, regret_r = fitted["weights"], fitted["reward_matrix"]
+        learn_info["regret_reward"] = {
+            "loss": fitted["loss"],
+            "accuracy": fitted["accuracy"],
+            "weights": regret_w.tolist(),
+        }
+    with _Phase(timing, "learn_partial_return_reward", "r̂ with the partial-return model", cache):
+        fitted = cache.run(
+            "learn_partial_return_reward",
+            fit(PartialReturnLearner, args.reward_steps, "learn_partial_return"),
         )
-        partial_w, partial_r = np.asarray(partial.weights), np.asarray(partial.reward_matrix)
-        learn_info["partial_return_reward"]["weights"] = partial_w.tolist()
+        partial_w, partial_r = fitted["weights"], fitted["reward_matrix"]
+        learn_info["partial_return_reward"] = {
+            "loss": fitted["loss"],
+            "accuracy": fitted["accuracy"],
+            "weights": partial_w.tolist(),
+        }
 
     # ---------------------------------------------------------------- zero-sample behaviours
     methods: dict[str, dict[str, Any]] = {}
@@ -286,21 +344,17 @@ def _run(args: Args, name: str, out: Path) -> int:
     # ---------------------------------------------------------------- RL behaviours
     curves: dict[str, tuple[NDArray, NDArray]] = {}
     q_tables: dict[str, NDArray[np.float64]] = {}
-    rl_runs: list[tuple[str, str, dict[str, Any]]] = [
-        ("q_learning_true_reward", "true reward", {}),
-        ("q_learning_regret_reward", "r̂ (regret)", {"mode": "linear_reward", "weights": regret_w}),
-        ("q_learning_advantage_as_reward", "Â* as reward", {"mode": "advantage", "table": advantage}),
-        ("q_learning_shifted_advantage", "shifted Â*", {"mode": "shifted_advantage", "table": advantage}),
-        (
-            "q_learning_true_advantage",
-            "the true A* (planning) as reward",
-            {"mode": "advantage", "table": np.asarray(evaluator.optimal.advantages)},
-        ),
-    ]
-    for key, text, wrap in rl_runs:
-        if args.rl_steps == 0:
-            break
-        with _Phase(timing, key, f"Q-learning on {text}, {args.rl_steps} env steps"):
+    rewards: dict[str, dict[str, Any]] = {
+        "true_reward": {},
+        "regret_reward": {"mode": "linear_reward", "weights": regret_w},
+        "advantage_as_reward": {"mode": "advantage", "table": advantage},
+        "shifted_advantage": {"mode": "shifted_advantage", "table": advantage},
+        "true_advantage": {"mode": "advantage", "table": np.asarray(evaluator.optimal.advantages)},
+    }
+
+    def q_learning(key: str, wrap: dict[str, Any]) -> Callable[[], dict[str, Any]]:
+        def phase() -> dict[str, Any]:
+            _fresh(tb / key)
             env = gym.make(ENV_ID)
             if wrap:
                 env = LearnedRewardWrapper(
@@ -311,16 +365,30 @@ def _run(args: Args, name: str, out: Path) -> int:
             callback = PolicyEvaluationCallback(evaluator, eval_freq=args.eval_freq)
             model.learn(args.rl_steps, callback=callback, progress_bar=args.progress)
             env.close()
-            _record_curve(methods, curves, policies, key, callback, model.greedy_policy())
-            q_tables[f"q_table_{key}"] = model.q_table.copy()
+            return {**_curve(callback, model.greedy_policy()), "q_table": model.q_table.copy()}
+
+        return phase
+
+    for key, text, reward in _RL_RUNS:
+        if args.rl_steps == 0:
+            break
+        with _Phase(timing, key, f"Q-learning on {text}, {args.rl_steps} env steps", cache):
+            ran = cache.run(key, q_learning(key, rewards[reward]))
+            _record_curve(methods, curves, policies, key, ran)
+            q_tables[f"q_table_{key}"] = ran["q_table"]
 
     if args.sb3_algorithm != "none" and args.sb3_steps > 0:
         key = f"{args.sb3_algorithm}_regret_reward"
-        with _Phase(
-            timing, key, f"SB3 {args.sb3_algorithm.upper()} on r̂ (regret), {args.sb3_steps} env steps"
-        ):
+
+        def sb3_phase() -> dict[str, Any]:
+            _fresh(tb / key)
             _, callback = _train_sb3(args, evaluator, regret_w, tb / key)
-            _record_curve(methods, curves, policies, key, callback, callback.policy_table())
+            return _curve(callback, callback.policy_table())
+
+        with _Phase(
+            timing, key, f"SB3 {args.sb3_algorithm.upper()} on r̂ (regret), {args.sb3_steps} env steps", cache
+        ):
+            _record_curve(methods, curves, policies, key, cache.run(key, sb3_phase))
 
     # ---------------------------------------------------------------- artefacts
     with _Phase(timing, "artefacts", f"writing {out}"):
@@ -386,20 +454,36 @@ def _train_sb3(args: Args, evaluator: PolicyEvaluator, weights: NDArray[np.float
     return model, callback
 
 
+def _curve(callback: PolicyEvaluationCallback, final_policy: NDArray[np.float64]) -> dict[str, Any]:
+    """What an RL phase keeps: its learning curve and final greedy policy."""
+    steps, scaled = callback.curve
+    return {
+        "steps": np.asarray(steps),
+        "scaled": np.asarray(scaled),
+        "average_returns": np.asarray(callback.average_returns, dtype=np.float64),
+        "final_policy": np.asarray(final_policy),
+    }
+
+
+def _fresh(folder: Path) -> None:
+    """Remove a phase's old TensorBoard/CSV folder before the phase runs again."""
+    if folder.exists():
+        shutil.rmtree(folder)
+
+
 def _record_curve(
     methods: dict[str, dict[str, Any]],
     curves: dict[str, tuple[NDArray, NDArray]],
     policies: dict[str, NDArray[np.float64]],
     key: str,
-    callback: PolicyEvaluationCallback,
-    final_policy: NDArray[np.float64],
+    ran: dict[str, Any],
 ) -> None:
-    steps, scaled = callback.curve
+    steps, scaled = ran["steps"], ran["scaled"]
     curves[key] = (steps, scaled)
-    policies[key] = final_policy
+    policies[key] = ran["final_policy"]
     methods[key] = {
         "scaled_return": float(scaled[-1]),
-        "average_return": float(callback.average_returns[-1]),
+        "average_return": float(ran["average_returns"][-1]),
         "env_steps": int(steps[-1]),
         "aac": area_above_curve(scaled, steps),
         "best_scaled_return": float(scaled.max()),

@@ -52,6 +52,7 @@ from rlhf_commands._advantage_cells import (
 )
 from rlhf_commands._learn import stable_seed
 from rlhf_commands._mdps import build_mdp, evaluator_for
+from rlhf_commands._run import pick
 
 Reward = Literal["true_reward", "optimal_advantage", "learned_advantage", "shifted_learned_advantage"]
 REWARDS: tuple[str, ...] = (
@@ -69,6 +70,7 @@ REWARD_LABELS: dict[str, str] = {
 SHAPING_CELL_VERSION = 2
 """Version 2: the Â* learner's resolved hyper-parameters are part of the cell (see _advantage_cells)."""
 QUICK = {"n_mdps": 3, "total_timesteps": 4000, "eval_freq": 200, "size": 1000, "n_steps": 200}
+DEFAULTS = {"total_timesteps": 100_000, "eval_freq": 1000, "size": 10_000}
 
 
 @dataclass
@@ -77,22 +79,24 @@ class _ShapingFlags:
     """Rewards to train Q-learning on (add shifted_learned_advantage for the max-0 variant)."""
     n_seeds: int = 1
     """Q-learning runs (seeds) per MDP and reward; AAC is averaged over them before the tests."""
-    total_timesteps: int = 100_000
-    """Environment steps of each Q-learning run."""
-    eval_freq: int = 1000
-    """Environment steps between evaluations of the greedy policy (101 points by default)."""
+    total_timesteps: int | None = None
+    """Environment steps of each Q-learning run (default 100000; 4000 with --quick)."""
+    eval_freq: int | None = None
+    """Environment steps between evaluations of the greedy policy (default 1000, i.e. 101 points;
+    200 with --quick)."""
     max_episode_steps: int = 1000
     """Episode cap (the reference's 1000)."""
     learning_rate: float = 0.5
     """Q-learning step size α (the reference's --LR 0.5)."""
     exploration_initial_eps: float = 0.4
     """ε at the first step (×0.99 after every step, as the reference)."""
-    size: int = 10000
-    """Preference pairs for learning Â*_r (regret labels, absorbing transitions included)."""
+    size: int | None = None
+    """Preference pairs for learning Â*_r (regret labels, absorbing transitions included; default
+    10000, 1000 with --quick)."""
     labels: Literal["noiseless", "stochastic"] = "noiseless"
     """Kind of synthetic regret labels for Â*_r."""
     advantage_n_steps: int | None = None
-    """Optimisation steps of the Â* learner (default: AdvantageLearner's)."""
+    """Optimisation steps of the Â* learner (default: AdvantageLearner's; 200 with --quick)."""
     advantage_learning_rate: float | None = None
     """Adam step size of the Â* learner (default: AdvantageLearner's)."""
 
@@ -111,19 +115,18 @@ class Args(RunFlags, _ShapingFlags, MdpFlags):
     out: Path | None = None
     """Run folder (default runs/shaping, or runs/shaping-quick with --quick). Reruns resume."""
     quick: bool = False
-    """A small version for tests and CI: 3 MDPs, 4000 steps (eval every 200), Â* from 1000 pairs."""
+    """A small version for tests and CI: 3 MDPs, 4000 steps (eval every 200), Â* from 1000 pairs
+    (flags given explicitly win)."""
 
 
 def _resolve(args: Args) -> tuple[list[dict[str, Any]], list[dict[str, Any]], Path, dict[str, Any]]:
     q = args.quick
-    total = QUICK["total_timesteps"] if q else args.total_timesteps
-    eval_freq = QUICK["eval_freq"] if q else args.eval_freq
-    size = QUICK["size"] if q else args.size
-    n_steps = (
-        (QUICK["n_steps"] if args.advantage_n_steps is None else args.advantage_n_steps)
-        if q
-        else args.advantage_n_steps
+    total = pick(
+        args.total_timesteps, q, default=DEFAULTS["total_timesteps"], quick_default=QUICK["total_timesteps"]
     )
+    eval_freq = pick(args.eval_freq, q, default=DEFAULTS["eval_freq"], quick_default=QUICK["eval_freq"])
+    size = pick(args.size, q, default=DEFAULTS["size"], quick_default=QUICK["size"])
+    n_steps = pick(args.advantage_n_steps, q, default=None, quick_default=QUICK["n_steps"])
     check_common((size,), (args.labels,), args.gamma)
     if not args.rewards:
         raise ValueError(f"--rewards: expected at least one of {', '.join(REWARDS)}")
@@ -218,6 +221,7 @@ def reward_table(cell: Mapping[str, Any]) -> tuple[np.ndarray | None, dict[str, 
 def run_shaping_cell(cell: Mapping[str, Any]) -> dict[str, Any]:
     """One Q-learning run on one MDP with one reward; the learning curve under the true reward and its AAC."""
     from gymnasium.wrappers import TimeLimit
+    from stable_baselines3.common.logger import Logger
 
     from delivery_env.env import DeliveryEnv
     from rlhf.callbacks import PolicyEvaluationCallback
@@ -243,6 +247,7 @@ def run_shaping_cell(cell: Mapping[str, Any]) -> dict[str, Any]:
         exploration_initial_eps=cell["exploration_initial_eps"],
         seed=seed,
         log_interval=10**9,
+        logger=Logger(folder=None, output_formats=[]),  # nothing logged (SB3's default makes a temp folder)
     )
     callback = PolicyEvaluationCallback(evaluator, cell["eval_freq"], dump=False)
     t0 = time.perf_counter()

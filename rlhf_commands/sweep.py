@@ -22,15 +22,17 @@ from typing import Any, Literal, Mapping
 
 import numpy as np
 
-from rlhf.experiments.runner import cell_key, load_finished_cells, run_cells
+from rlhf.experiments.runner import cell_key, load_finished_cells, run_cells, run_folder
 from rlhf.experiments.stats import summarize_scaled_returns, wilcoxon_paired
 from rlhf.io import atomic_open, write_json
 from rlhf.plotting import pyplot, save_figure
 from rlhf_commands._learn import MODELS, cell_dataset_seed, code_version, learn_reward, stable_seed
 from rlhf_commands._mdps import build_mdp, evaluator_for, folder_specs, generator_specs, policy_set_for
+from rlhf_commands._run import pick
 
 LABEL_KINDS: tuple[str, ...] = ("noiseless", "stochastic")
 DEFAULT_SIZES: tuple[int, ...] = (300, 1000, 3000, 10000, 30000, 100000)
+DEFAULT_N_MDPS = 100
 QUICK_N_MDPS = 4
 QUICK_SIZES: tuple[int, ...] = (300, 1000)
 CELL_VERSION = 3
@@ -42,15 +44,17 @@ class Args:
     """Fig. 7: learn r̂ with the partial-return and regret models from regret-generated preferences on
     random delivery MDPs; fraction near-optimal, scaled returns and Wilcoxon tests per dataset size."""
 
-    n_mdps: int = 100
-    """Number of generated random MDPs (board seeds --seed, --seed + 1, …); ignored with --mdps."""
+    n_mdps: int | None = None
+    """Number of generated random MDPs (board seeds --seed, --seed + 1, …; default 100, 4 with
+    --quick); ignored with --mdps."""
     seed: int = 0
     """First board seed, and the seed of every dataset draw."""
     mdps: Path | None = None
     """Folder of MDP JSON files (e.g. ../shared/data/reference_mdps, the reference's 50) instead of
     generated boards."""
-    sizes: tuple[int, ...] = DEFAULT_SIZES
-    """Dataset sizes (number of preference pairs)."""
+    sizes: tuple[int, ...] | None = None
+    """Dataset sizes (number of preference pairs; default 300 1000 3000 10000 30000 100000, 300 1000
+    with --quick)."""
     models: tuple[Literal["partial_return", "regret"], ...] = ("partial_return", "regret")
     """Preference models that learn r̂."""
     labels: tuple[Literal["noiseless", "stochastic"], ...] = ("noiseless", "stochastic")
@@ -69,21 +73,21 @@ class Args:
     workers: int | None = None
     """Parallel workers (default: all CPUs)."""
     quick: bool = False
-    """A small version for tests and CI: 4 MDPs × sizes 300 and 1000."""
+    """A small version for tests and CI: 4 MDPs × sizes 300 and 1000 (flags given explicitly win)."""
     progress: bool = True
     """Show a progress bar."""
     mdp_limit: int | None = field(default=None)
-    """Use only the first N MDPs of --mdps."""
+    """Use only the first N MDPs of --mdps (default all, 4 with --quick)."""
     finished_only: bool = False
     """Compute nothing: summarise the MDPs whose cells are all finished in --out (e.g. while a sweep
     is still running, or after stopping one)."""
 
 
 def _resolve(args: Args) -> tuple[list[dict[str, Any]], tuple[int, ...], Path]:
-    if args.quick:
-        n_mdps, sizes = min(args.n_mdps, QUICK_N_MDPS), QUICK_SIZES
-    else:
-        n_mdps, sizes = args.n_mdps, tuple(args.sizes)
+    n_mdps = pick(args.n_mdps, args.quick, default=DEFAULT_N_MDPS, quick_default=QUICK_N_MDPS)
+    sizes = tuple(pick(args.sizes, args.quick, default=DEFAULT_SIZES, quick_default=QUICK_SIZES))
+    if n_mdps < 1:
+        raise ValueError(f"--n-mdps: expected at least 1, got {n_mdps}")
     if not sizes or any(int(n) < 1 for n in sizes):
         raise ValueError(f"--sizes: expected positive numbers of pairs, got {list(sizes)}")
     if not args.models:
@@ -366,13 +370,25 @@ def run(args: Args) -> int:
             "code": code_version(),
         },
     }
+    # --finished-only summarises beside a live sweep: it checks the folder is a sweep's, takes no lock.
+    with run_folder(out, "sweep", lock=not args.finished_only) as folder:
+        return _run(args, folder.path, specs, cells, config, folder.write_config)
+
+
+def _run(
+    args: Args,
+    out: Path,
+    specs: list[dict[str, Any]],
+    cells: list[dict[str, Any]],
+    config: dict[str, Any],
+    write_config: Any,
+) -> int:
     t0 = time.perf_counter()
     if args.finished_only:
         cells, results, specs = _finished_mdps(out, cells, specs)
         config["resolved"]["finished_only"] = {"n_mdps": len(specs), "n_cells": len(cells)}
     else:
-        out.mkdir(parents=True, exist_ok=True)
-        write_json(out / "config.json", config)
+        write_config(config)
         results = run_cells(
             cells,
             run_sweep_cell,

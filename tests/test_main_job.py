@@ -105,8 +105,8 @@ def test_bad_flags_give_one_error_line_and_exit_2(capsys: pytest.CaptureFixture[
     assert not (tmp_path / "bad").exists()
     (tmp_path / "file").write_text("x")
     assert train.main(["--out", str(tmp_path / "file"), "--rl-steps", "0"]) == 2
-    assert (
-        capsys.readouterr().err.strip() == f"error: --out {tmp_path / 'file'}: exists and is not a directory"
+    assert capsys.readouterr().err.strip() == (
+        f"error: --out {tmp_path / 'file'}: exists and is not a directory; choose a folder for the run"
     )
 
 
@@ -115,6 +115,7 @@ def test_a_failed_run_leaves_no_stale_results(tmp_path: Path, monkeypatch: pytes
 
     out = tmp_path / "run"
     out.mkdir()
+    (out / "config.json").write_text('{"command": "main"}')  # an earlier main job's folder
     (out / "results.json").write_text('{"methods": {}}')
     (out / "timing.json").write_text("{}")
 

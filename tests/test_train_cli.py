@@ -25,7 +25,7 @@ def test_unknown_command(capsys: pytest.CaptureFixture[str]) -> None:
         (["--noise", "loud"], "invalid choice 'loud' for argument '--noise'"),
         (["--bogus-flag"], "--bogus-flag"),
         (["--n-pairs", "abc"], "--n-pairs"),
-        (["likelihood"], "missing required flag(s): --data, --out"),
+        (["likelihood", "--folds"], "--folds"),
     ],
 )
 def test_bad_flags_give_one_line(argv: list[str], expected: str, capsys: pytest.CaptureFixture[str]) -> None:
