@@ -222,6 +222,10 @@ def _read_array(
         flat = flat.view(np.uint8) != 0  # any nonzero byte is True, as numpy's own casts read it
     elif not dtype.isnative:
         flat = flat.astype(dtype.newbyteorder("="))
+    if dtype.kind == "U" and count:
+        codes = flat.view(np.uint32)
+        if int(codes.max()) > 0x10FFFF:  # not a code point: str() of it would fail inside CPython
+            raise ValueError(f"{where}: str array holds {int(codes.max()):#x}, not a Unicode code point")
     return flat.reshape(shape, order="F" if fortran else "C")
 
 
