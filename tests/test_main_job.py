@@ -127,3 +127,47 @@ def test_a_failed_run_leaves_no_stale_results(tmp_path: Path, monkeypatch: pytes
         run(Args(**TINY, out=out))
     assert (out / "config.json").is_file()  # this run's flags
     assert not (out / "results.json").exists() and not (out / "timing.json").exists()
+
+
+def test_ctrl_c_then_resume_gives_the_same_results(
+    runs: tuple[Path, Path],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """Ctrl-C in the second Q-learning run: one line, exit 130, the 4 finished phases kept; the same
+    command again reuses them, computes the rest and writes the uninterrupted run's results.json (and no
+    SB3 temp folder appears on the way)."""
+    import rlhf_commands.main_job as main_job
+
+    real_learn = main_job.QLearning.learn
+    calls = []
+
+    def interrupted_learn(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_learn(self, *args, **kwargs)
+
+    import tempfile
+
+    temp = tmp_path / "tmp"
+    temp.mkdir()
+    monkeypatch.setenv("TMPDIR", str(temp))
+    monkeypatch.setattr(tempfile, "tempdir", None)
+    out = tmp_path / "run"
+    flags = [f"--{k.replace('_', '-')}={v}" for k, v in TINY.items() if k != "progress"] + ["--no-progress"]
+    monkeypatch.setattr(main_job.QLearning, "learn", interrupted_learn)
+    assert train.main([*flags, "--out", str(out)]) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"interrupted: 4 of 9 phases done and kept in {out}; run the same command again to resume"]
+    assert not (out / "results.json").exists()
+
+    monkeypatch.setattr(main_job.QLearning, "learn", real_learn)
+    assert train.main([*flags, "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "resuming: 4 of 9 phases already done in" in captured.err
+    assert captured.out.count("(kept from an earlier run)") == 4
+    assert (out / "results.json").read_text() == (runs[0] / "results.json").read_text()
+    # Every logger was given explicitly: no empty SB3-<date> folder in the system temp dir.
+    assert not list(temp.glob("SB3-*"))

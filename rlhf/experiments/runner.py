@@ -371,6 +371,7 @@ def check_run_folder(run_dir: Path, command: str, flag: str = "--out") -> None:
         raise RunFolderError(f"{flag} {run_dir}: exists and is not a directory; choose a folder for the run")
     if not run_dir.is_dir():
         return
+    _probe_lock(run_dir, flag)  # a live run's folder: say so first, whatever it holds yet
     owner = run_folder_owner(run_dir)
     if owner is None:
         if (run_dir / "results.json").exists() or (run_dir / "cells").is_dir():
@@ -383,7 +384,6 @@ def check_run_folder(run_dir: Path, command: str, flag: str = "--out") -> None:
             f"{flag} {run_dir}: is the run folder of `train.py {owner}`; `train.py {command}` will not "
             f"overwrite it (choose another {flag}, or remove that folder)"
         )
-    _probe_lock(run_dir, flag)
 
 
 @dataclass(frozen=True)

@@ -207,16 +207,6 @@ def test_ray_missing_gives_install_hint(tmp_path, monkeypatch):
         run_cells(make_cells(tmp_path, 1), record_call, tmp_path / "run", backend="ray", progress=False)
 
 
-def test_ray_backend_on_a_local_two_cpu_ray(tmp_path):
-    pytest.importorskip("ray", reason="Ray is an optional extra: pip install 'regret-rlhf[ray]'")
-    cells = make_cells(tmp_path, 6)
-    run_cells(cells[:2], record_call, tmp_path / "run", backend="serial", progress=False)
-    results = run_cells(cells, record_call, tmp_path / "run", backend="ray", n_workers=2, progress=False)
-    assert [r["y"] for r in results] == [i * i for i in range(6)]
-    assert calls_per_key(tmp_path / "calls") == {cell_key(c): 1 for c in cells}
-    assert len(list((tmp_path / "run" / "cells").glob("*.json"))) == 6
-
-
 def test_sigterm_stops_a_process_pool_cleanly(tmp_path):
     """SIGTERM (what schedulers send) stops the pool and its workers; the rerun finishes the rest."""
     cells = make_cells(tmp_path, 8, sleep=0.5)
@@ -253,3 +243,131 @@ def test_sigterm_stops_a_process_pool_cleanly(tmp_path):
     calls = calls_per_key(tmp_path / "calls")
     assert all(calls[k] == 1 for k in done_before)
     assert len(list(cells_dir.glob("*.json"))) == 8
+
+
+# --------------------------------------------------------------------------- processes outliving the driver
+
+
+def _children(pid: int) -> list[int]:
+    """Live (non-zombie) child processes of ``pid`` (Linux /proc)."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            fields = stat[stat.rindex(")") + 2 :].split()
+            if fields[0] != "Z" and int(fields[1]) == pid:
+                out.append(int(entry.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat[stat.rindex(")") + 2] != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc (Linux)")
+def test_workers_exit_when_the_driver_is_killed(tmp_path):
+    """SIGKILL the driver only: its spawn workers and the resource tracker go too (no orphans)."""
+    cells = make_cells(tmp_path, 6, sleep=30)
+    script = textwrap.dedent(
+        f"""
+        import json, sys
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from test_experiments_runner import record_call
+        from rlhf.experiments.runner import run_cells
+        from pathlib import Path
+        cells = json.loads({json.dumps(json.dumps(cells))})
+        run_cells(cells, record_call, Path({str(tmp_path / "run")!r}), backend="process", n_workers=2,
+                  progress=False)
+        """
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO)
+    calls = tmp_path / "calls"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:  # both workers are inside a cell
+        if calls.is_dir() and len(list(calls.iterdir())) >= 2:
+            break
+        if proc.poll() is not None:
+            pytest.fail(f"the driver ended early with exit code {proc.returncode}")
+        time.sleep(0.05)
+    children = _children(proc.pid)
+    assert len(children) >= 3  # two workers and the resource tracker
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    deadline = time.monotonic() + 20
+    while any(_alive(c) for c in children) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not [c for c in children if _alive(c)]
+
+
+# --------------------------------------------------------------------------- Ray = process pool
+
+
+def test_ray_backend_gives_the_process_backends_results(tmp_path):
+    """A local Ray with 2 workers: the same real cells (learning r̂ on random MDPs) give the same
+    results as the process pool, and Ray resumes a folder like the other backends."""
+    pytest.importorskip("ray", reason="Ray is an optional extra: pip install 'regret-rlhf[ray]'")
+    from rlhf_commands import sweep
+
+    args = sweep.Args(n_mdps=2, sizes=(60,), labels=("noiseless",), progress=False)
+    specs, sizes, _ = sweep._resolve(args)
+    cells = sweep.make_cells(args, specs, sizes)
+    assert len(cells) == 4
+    by_process = run_cells(
+        cells, sweep.run_sweep_cell, tmp_path / "p", backend="process", n_workers=2, progress=False
+    )
+    run_cells(cells[:1], sweep.run_sweep_cell, tmp_path / "r", backend="serial", progress=False)
+    by_ray = run_cells(
+        cells, sweep.run_sweep_cell, tmp_path / "r", backend="ray", n_workers=2, progress=False
+    )
+
+    def science(r):
+        return {k: v for k, v in r.items() if not k.endswith("_seconds")}
+
+    assert [science(r) for r in by_ray] == [science(r) for r in by_process]
+    assert len(list((tmp_path / "r" / "cells").glob("*.json"))) == 4
+
+
+# --------------------------------------------------------------------------- phases of one job
+
+
+def test_phase_cache_is_keyed_by_settings_and_round_trips(tmp_path):
+    import numpy as np
+
+    from rlhf.experiments.runner import PhaseCache
+
+    calls = []
+
+    def phase():
+        calls.append(1)
+        return {"table": np.arange(6.0).reshape(2, 3), "loss": 0.25, "info": {"n": 3}}
+
+    cache = PhaseCache(tmp_path, {"seed": 0, "n": 10})
+    first = cache.run("fit", phase)
+    assert not cache.reused and cache.done == ["fit"]
+    again = PhaseCache(tmp_path, {"n": 10, "seed": 0})  # same settings, any order
+    assert again.stored("fit")
+    second = again.run("fit", phase)
+    assert len(calls) == 1 and again.reused == ["fit"]
+    assert second["loss"] == first["loss"] == 0.25 and second["info"] == {"n": 3}
+    np.testing.assert_array_equal(second["table"], first["table"])
+    other = PhaseCache(tmp_path, {"seed": 1, "n": 10})  # other settings: recomputed
+    assert not other.stored("fit")
+    other.run("fit", phase)
+    assert len(calls) == 2
+    (tmp_path / "phases" / "fit.npz").write_bytes(b"PK\x03\x04 broken")
+    with pytest.warns(UserWarning, match="will be recomputed"):
+        PhaseCache(tmp_path, {"seed": 1, "n": 10}).run("fit", phase)
+    assert len(calls) == 3
+    interrupted = other.interrupted(5, KeyboardInterrupt())
+    assert (
+        str(interrupted)
+        == f"interrupted: 1 of 5 phases done and kept in {tmp_path}; run the same command again to resume"
+    )
+    assert interrupted.signum == signal.SIGINT
