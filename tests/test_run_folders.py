@@ -356,3 +356,31 @@ def test_console_script_runs_what_train_py_runs() -> None:
     proc = subprocess.run([str(script), "no-such-command"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert proc.stderr.strip().startswith("error: unknown command 'no-such-command'")
+
+
+def test_gym_make_without_importing_the_package() -> None:
+    """Gymnasium 1.x has no plugin entry points: the `module:id` form imports delivery_env (docs/domain.md)."""
+    code = """
+import gymnasium as gym
+from gymnasium.error import NameNotFound, NamespaceNotFound
+try:
+    gym.make("delivery_env/Delivery-v0")
+except NamespaceNotFound:
+    print("plain id: not registered before the import")
+try:
+    gym.make("delivery_env:Delivery-v0")
+except NameNotFound:
+    print("module form without the namespace: not found")
+env = gym.make("delivery_env:delivery_env/Delivery-v0")
+print(env.spec.id, env.reset(seed=0)[0] in range(100))
+env = gym.make("delivery_env:delivery_env/RandomDelivery-v0", board_seed=3)
+print(env.spec.id)
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.splitlines() == [
+        "plain id: not registered before the import",
+        "module form without the namespace: not found",
+        "delivery_env/Delivery-v0 True",
+        "delivery_env/RandomDelivery-v0",
+    ]
