@@ -75,7 +75,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bomb.npz"
         bomb(path, args.megabytes)
-        print(f"bomb: {path.stat().st_size / 1024:.0f} KiB on disk, {args.megabytes} MiB inflated; code: {args.code}")
+        print(
+            f"bomb: {path.stat().st_size / 1024:.0f} KiB on disk, {args.megabytes} MiB inflated; code: {args.code}"
+        )
         out = subprocess.run(
             [sys.executable, "-c", CHILD, str(args.code.resolve()), str(path)],
             capture_output=True,

@@ -204,7 +204,7 @@ def _read_array(
         )
     budget[0] -= nbytes
     flat = np.empty(count, dtype=dtype)
-    raw = memoryview(flat.view(np.uint8)) if count else memoryview(b"")
+    raw = flat.view(np.uint8).data if count else memoryview(b"")
     pos = 0
     while pos < nbytes:
         got = f.readinto(raw[pos : pos + _CHUNK])  # type: ignore[attr-defined]
