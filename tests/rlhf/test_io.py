@@ -41,3 +41,109 @@ def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path: Pat
     with pytest.raises(TypeError, match="object"):
         write_npz(tmp_path / "o.npz", x=np.array([{}], dtype=object))
     assert not (tmp_path / "o.npz").exists()
+
+
+# --------------------------------------------------------------------------- safe reading
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from rlhf.io import (  # noqa: E402
+    ReadLimits,
+    check_int_range,
+    json_depth,
+    loads_json,
+    read_json,
+    read_npy,
+    read_npz,
+)
+
+INT_DTYPES = ["int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64"]
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    dtype=st.sampled_from(INT_DTYPES),
+    data=st.data(),
+    low=st.integers(-(2**64), 2**64),
+    span=st.integers(0, 2**65),
+)
+def test_check_int_range_is_exact_in_every_dtype(
+    dtype: str, data: st.DataObject, low: int, span: int
+) -> None:
+    """Compared as exact integers, whatever the dtype: no wrap, no float rounding."""
+    info = np.iinfo(dtype)
+    values = data.draw(st.lists(st.integers(int(info.min), int(info.max)), min_size=1, max_size=6))
+    arr = np.array(values, dtype=dtype)
+    high = low + span
+    top = min(high, int(np.iinfo(np.int64).max))  # ids come back as int64: nothing above fits
+    bad = [i for i, v in enumerate(values) if v < low or v > top]
+    if bad:
+        with pytest.raises(ValueError, match=rf"found {values[bad[0]]} at index {bad[0]}$"):
+            check_int_range(arr, "x", low, high)
+    else:
+        out = check_int_range(arr, "x", low, high)
+        assert out.dtype == np.int64 and out.tolist() == values
+
+
+def test_check_int_range_refuses_non_integers() -> None:
+    for arr in (np.array([1.0, 2.0]), np.array([True]), np.array(["1"])):
+        with pytest.raises(ValueError, match="expected integers, got dtype"):
+            check_int_range(arr, "ids", 0, 10)
+    with pytest.raises(ValueError, match=r"found 18446744073709551615 at index \(1, 0\)"):
+        check_int_range(np.array([[0], [2**64 - 1]], dtype=np.uint64), "ids", 0, 2**64)
+
+
+def test_json_bounds() -> None:
+    assert json_depth('{"a": [1, {"b": "[[[[["}]}') == 3  # brackets inside strings do not count
+    assert json_depth(r'["\"[[[", []]') == 2
+    assert loads_json('{"a": [1, 2]}', "m") == {"a": [1, 2]}
+    with pytest.raises(ValueError, match="m: JSON nested 65 levels deep, more than the limit of 64"):
+        loads_json("[" * 65 + "]" * 65, "m")
+    loads_json("[" * 64 + "]" * 64, "m")
+    with pytest.raises(ValueError, match="more than the limit of 10"):
+        loads_json('"' + "x" * 20 + '"', "m", max_chars=10)
+    with pytest.raises(ValueError, match="Infinity is not valid JSON"):
+        loads_json("[Infinity]", "m")
+    with pytest.raises(ValueError, match=r"m: not valid JSON \(Expecting value at line 1 column 1\)"):
+        loads_json("", "m")
+
+
+def test_read_json(tmp_path: Path) -> None:
+    p = tmp_path / "c.json"
+    p.write_text('{"x": 1}')
+    assert read_json(p) == {"x": 1}
+    p.write_bytes(b"\xff\xfe")
+    with pytest.raises(ValueError, match=r"c\.json: not UTF-8 text"):
+        read_json(p)
+    with pytest.raises(ValueError, match=r"nope\.json: cannot read"):
+        read_json(tmp_path / "nope.json")
+
+
+def test_read_npy_and_npz_round_trip_and_limits(tmp_path: Path) -> None:
+    arrays = {
+        "i": np.arange(12, dtype=">i4").reshape(3, 4),
+        "f": np.asfortranarray(np.linspace(0, 1, 6).reshape(2, 3)),
+        "b": np.array([True, False]),
+        "s": np.array(["héllo", "x"]),
+        "e": np.zeros((0, 3)),
+    }
+    np.savez_compressed(tmp_path / "a.npz", **arrays)  # type: ignore[arg-type]
+    got = read_npz(tmp_path / "a.npz")
+    assert sorted(got) == sorted(arrays)
+    for k, v in arrays.items():
+        np.testing.assert_array_equal(got[k], v)
+        assert got[k].dtype.isnative and got[k].shape == v.shape
+    np.save(tmp_path / "a.npy", arrays["f"])
+    np.testing.assert_array_equal(read_npy(tmp_path / "a.npy"), arrays["f"])
+    small = ReadLimits(max_array_bytes=40)
+    with pytest.raises(
+        ValueError, match=r"member 'i\.npy': header declares shape \(3, 4\) of >i4 \(48 bytes\)"
+    ):
+        read_npz(tmp_path / "a.npz", limits=small)
+    with pytest.raises(ValueError, match=r"a\.npy: header declares shape \(2, 3\) of float64 \(48 bytes\)"):
+        read_npy(tmp_path / "a.npy", limits=small)
+    with pytest.raises(ValueError, match=r"member .b\.npy.: dtype bool refused; expected a plain signed integer, float array"):
+        read_npz(tmp_path / "a.npz", kinds=frozenset("if"))
+    with pytest.raises(ValueError, match="max_members: expected a positive integer"):
+        ReadLimits(max_members=0)
