@@ -189,7 +189,12 @@ def test_two_commands_on_one_folder_at_once(tmp_path: Path) -> None:
     first = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     try:
         _wait_for(lambda: (out / ".lock").is_file() and (out / ".lock").read_text(), first, 240)
-        second = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=240)
+        # Hold the first run inside its work (however fast it is) while the second starts.
+        os.kill(first.pid, signal.SIGSTOP)
+        try:
+            second = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=240)
+        finally:
+            os.kill(first.pid, signal.SIGCONT)
         assert second.returncode == 2
         assert second.stderr.strip().splitlines() == [
             f"error: --out {out}: in use by another run (pid {first.pid}, advantage-vs-reward); wait for it to "
