@@ -143,7 +143,9 @@ def test_read_npy_and_npz_round_trip_and_limits(tmp_path: Path) -> None:
         read_npz(tmp_path / "a.npz", limits=small)
     with pytest.raises(ValueError, match=r"a\.npy: header declares shape \(2, 3\) of float64 \(48 bytes\)"):
         read_npy(tmp_path / "a.npy", limits=small)
-    with pytest.raises(ValueError, match=r"member .b\.npy.: dtype bool refused; expected a plain signed integer, float array"):
+    with pytest.raises(
+        ValueError, match=r"member .b\.npy.: dtype bool refused; expected a plain signed integer, float array"
+    ):
         read_npz(tmp_path / "a.npz", kinds=frozenset("if"))
     with pytest.raises(ValueError, match="max_members: expected a positive integer"):
         ReadLimits(max_members=0)
