@@ -7,13 +7,17 @@ import contextlib
 import json
 import math
 import os
+import stat
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, Iterator
+from typing import IO, TYPE_CHECKING, Any, Iterator
 
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    import zipfile
 
 
 def _umask() -> int:
@@ -51,7 +55,7 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "w") -> Iterator[IO[An
 def write_json(path: str | os.PathLike[str], data: Any) -> None:
     """Write ``data`` as indented JSON, atomically."""
     with atomic_open(path, "w") as f:
-        json.dump(data, f, indent=2, sort_keys=False, default=_json_default)
+        json.dump(data, f, indent=2, sort_keys=False, default=json_default)
         f.write("\n")
 
 
@@ -64,7 +68,9 @@ def write_npz(path: str | os.PathLike[str], **arrays: Any) -> None:
         np.savez(f, **arrays)
 
 
-def _json_default(obj: Any) -> Any:
+def json_default(obj: Any) -> Any:
+    """The ``default=`` of :func:`json.dump` used by :func:`write_json`: numpy scalars and arrays as
+    Python numbers and lists, paths as strings; anything else is a ``TypeError``."""
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, np.ndarray):
@@ -88,7 +94,19 @@ _CHUNK = 1 << 20
 ALLOWED_KINDS: frozenset[str] = frozenset("biufU")
 """Array kinds a reader accepts by default: bool, signed and unsigned integers, floats, unicode."""
 
-_KIND_NAMES = {"b": "bool", "i": "signed integer", "u": "unsigned integer", "f": "float", "U": "str"}
+_KIND_ORDER = "biufcmMSUV"
+_KIND_NAMES = {
+    "b": "bool",
+    "i": "signed integer",
+    "u": "unsigned integer",
+    "f": "float",
+    "c": "complex",
+    "m": "timedelta",
+    "M": "datetime",
+    "S": "bytes",
+    "U": "str",
+    "V": "void",
+}
 
 
 @dataclass(frozen=True)
@@ -112,19 +130,26 @@ class ReadLimits:
     ``ratio_floor``: a deflate bomb is refused from the zip directory, before decompressing."""
     ratio_floor: int = 16 << 20
     """Members up to this uncompressed size are exempt from ``max_ratio`` (small either way)."""
+    max_file_bytes: int | None = None
+    """Largest file on disk; ``None``: no bound of its own (the bounds above limit what is read)."""
 
     def __post_init__(self) -> None:
         for name in ("max_array_bytes", "max_total_bytes", "max_header_bytes", "max_members", "max_ratio"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"ReadLimits.{name}: expected a positive integer, got {value!r}")
+            _check_positive(name, getattr(self, name))
+        if self.max_file_bytes is not None:
+            _check_positive("max_file_bytes", self.max_file_bytes)
+
+
+def _check_positive(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"ReadLimits.{name}: expected a positive integer, got {value!r}")
 
 
 DEFAULT_LIMITS = ReadLimits()
 
 
 def _describe_kinds(kinds: frozenset[str]) -> str:
-    return ", ".join(_KIND_NAMES.get(k, k) for k in sorted(kinds, key="biufU".find))
+    return ", ".join(_KIND_NAMES.get(k, k) for k in sorted(kinds, key=_KIND_ORDER.find))
 
 
 def _check_dtype(dtype: np.dtype, where: str, kinds: frozenset[str]) -> None:
@@ -140,6 +165,10 @@ def _check_dtype(dtype: np.dtype, where: str, kinds: frozenset[str]) -> None:
         raise ValueError(f"{where}: zero-size dtype {dtype} refused")
 
 
+def _bad_header(where: str, text: str) -> ValueError:
+    return ValueError(f"{where}: corrupt .npy header (bad .npy header: {text})")
+
+
 def _read_header(f: IO[bytes], where: str, limits: ReadLimits) -> tuple[tuple[int, ...], bool, np.dtype]:
     """Parse a ``.npy`` header with numpy's public API; return ``(shape, fortran_order, dtype)``."""
     from numpy.lib import format as npy
@@ -147,60 +176,69 @@ def _read_header(f: IO[bytes], where: str, limits: ReadLimits) -> tuple[tuple[in
     magic = f.read(len(_NPY_MAGIC))
     if magic != _NPY_MAGIC:
         raise ValueError(
-            f"{where}: not a .npy file (bad header: expected the magic {_NPY_MAGIC!r}, got {magic[:8]!r})"
+            f"{where}: not a .npy file (bad header: corrupt or truncated, no .npy header: expected the "
+            f"magic {_NPY_MAGIC!r}, got {magic[:8]!r})"
         )
     version = f.read(2)
     if len(version) != 2:
         raise ValueError(f"{where}: corrupt or truncated .npy file (ends inside the header)")
-    major, minor = version[0], version[1]
+    readers = {(1, 0): npy.read_array_header_1_0, (2, 0): npy.read_array_header_2_0}
+    if (version[0], version[1]) not in readers:
+        raise ValueError(
+            f"{where}: bad .npy header (.npy format version {version[0]}.{version[1]} refused, "
+            "expected 1.0 or 2.0)"
+        )
     try:
-        if (major, minor) == (1, 0):
-            shape, fortran, dtype = npy.read_array_header_1_0(f, max_header_size=limits.max_header_bytes)
-        elif (major, minor) == (2, 0):
-            shape, fortran, dtype = npy.read_array_header_2_0(f, max_header_size=limits.max_header_bytes)
-        else:
-            raise ValueError(f"{where}: .npy format version {major}.{minor} refused (expected 1.0 or 2.0)")
+        shape, fortran, dtype = readers[version[0], version[1]](f, max_header_size=limits.max_header_bytes)
     except ValueError as e:
-        if str(e).startswith(where):
-            raise
         text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         if "max_header_size" in text or "Header info length" in text:
             text = f"header longer than {limits.max_header_bytes} bytes"
         elif text.startswith("EOF"):
             raise ValueError(f"{where}: corrupt or truncated .npy file (ends inside the header)") from None
-        raise ValueError(f"{where}: corrupt .npy header ({text[:200]})") from None
+        raise _bad_header(where, text[:200]) from None
     except (SyntaxError, TypeError, MemoryError, RecursionError, OverflowError) as e:
-        raise ValueError(f"{where}: corrupt .npy header ({type(e).__name__})") from None
+        raise _bad_header(where, type(e).__name__) from None
     return tuple(int(n) for n in shape), bool(fortran), np.dtype(dtype)
 
 
 def _read_array(
     f: IO[bytes], where: str, limits: ReadLimits, kinds: frozenset[str], available: int, budget: list[int]
 ) -> NDArray:
-    """Read one ``.npy`` stream holding ``available`` bytes in all (header included), within ``budget``."""
-    start = f.tell() if f.seekable() else None
+    """Read one ``.npy`` stream holding ``available`` bytes in all (header included), within ``budget``.
+
+    The header is checked in this order: its dtype; the size of its data against the limit of one
+    array (where that limit is tighter than the file's); against the bytes the stream holds; against
+    what is left of the file's budget. Nothing is allocated before all of them pass.
+    """
+    start = f.tell()
     shape, fortran, dtype = _read_header(f, where, limits)
-    header_bytes = (f.tell() - start) if start is not None else None
+    header_bytes = f.tell() - start
     _check_dtype(dtype, where, kinds)
     if any(n < 0 for n in shape):
-        raise ValueError(f"{where}: corrupt .npy header (negative dimension in shape {shape})")
+        raise _bad_header(where, f"negative dimension in shape {shape}")
     count = math.prod(shape)
     nbytes = count * dtype.itemsize
-    if nbytes > limits.max_array_bytes:
+    if nbytes > limits.max_array_bytes and limits.max_array_bytes < limits.max_total_bytes:
         raise ValueError(
             f"{where}: header declares shape {shape} of {dtype} ({nbytes:,} bytes), more than the "
-            f"{limits.max_array_bytes:,}-byte limit of one array"
+            f"{limits.max_array_bytes:,}-byte limit of one array (none of the data it announces is read)"
+        )
+    held = available - header_bytes
+    if nbytes > held:
+        raise ValueError(
+            f"{where}: corrupt or truncated .npy file (truncated: it claims {nbytes} bytes of data but "
+            f"holds {held}+ bytes)"
+        )
+    if nbytes < held:
+        raise ValueError(
+            f"{where}: corrupt or truncated .npy file (has extra data after the array: its header "
+            f"announces {nbytes} bytes of data, it holds {held})"
         )
     if nbytes > budget[0]:
         raise ValueError(
-            f"{where}: header declares {nbytes:,} bytes, more than the {limits.max_total_bytes:,} bytes "
-            "allowed for all arrays of one file"
-        )
-    if header_bytes is not None and header_bytes + nbytes != available:
-        what = "truncated" if header_bytes + nbytes > available else "has extra data after the array"
-        raise ValueError(
-            f"{where}: corrupt or truncated .npy file ({what}: the header declares {nbytes:,} bytes of "
-            f"data, the file holds {available - header_bytes:,})"
+            f"{where}: header declares {nbytes:,} bytes, which with the arrays before it is more than the "
+            f"limit of {limits.max_total_bytes:,} bytes for all arrays of one file"
         )
     budget[0] -= nbytes
     flat = np.empty(count, dtype=dtype)
@@ -229,29 +267,54 @@ def _read_array(
     return flat.reshape(shape, order="F" if fortran else "C")
 
 
+def _open_regular(path: Path, expected: str, limits: ReadLimits) -> tuple[IO[bytes], int]:
+    """Open ``path`` if it is a non-empty regular file within ``limits.max_file_bytes``; return the file
+    and its size. The checks are made on the open descriptor (a path swapped in between is not read)
+    and the open does not wait (a named pipe with no writer is refused, not waited on)."""
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0)
+    try:
+        fd = os.open(path, flags)
+    except FileNotFoundError:
+        raise ValueError(f"{path}: file not found") from None
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read ({e.strerror or e})") from None
+    try:
+        st = os.fstat(fd)
+        if stat.S_ISDIR(st.st_mode):
+            raise ValueError(f"{path}: is a directory, expected {expected}")
+        if not stat.S_ISREG(st.st_mode):
+            raise ValueError(f"{path}: not a regular file (a pipe or a device?), expected {expected}")
+        if st.st_size == 0:
+            raise ValueError(f"{path}: empty file, expected {expected}")
+        if limits.max_file_bytes is not None and st.st_size > limits.max_file_bytes:
+            raise ValueError(
+                f"{path}: {st.st_size:,} bytes, more than the {limits.max_file_bytes:,}-byte limit of one file"
+            )
+        return os.fdopen(fd, "rb"), st.st_size
+    except BaseException:
+        os.close(fd)
+        raise
+
+
 def read_npy(
     path: str | os.PathLike[str],
     *,
     limits: ReadLimits = DEFAULT_LIMITS,
     kinds: frozenset[str] = ALLOWED_KINDS,
 ) -> NDArray:
-    """Read one ``.npy`` file safely: no pickles, a parsed and bounded header, only ``kinds`` dtypes,
-    shape × itemsize checked against ``limits`` and against the file size before reading.
+    """Read one ``.npy`` file safely: a regular file (not a directory, pipe or device), no pickles, a
+    parsed and bounded header, only ``kinds`` dtypes, shape × itemsize checked against ``limits`` and
+    against the file size before reading.
 
     Raises:
-        ValueError: naming the file and what was expected (missing, empty, not ``.npy``, a bad or too
-            long header, a refused dtype, too large, truncated, extra data).
+        ValueError: naming the file and what was expected (missing, not a regular file, empty, too
+            large, not ``.npy``, a bad or too long header, a refused dtype, truncated, extra data).
     """
     path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: file not found")
+    f, size = _open_regular(path, "a .npy array", limits)
     try:
-        with open(path, "rb") as f:
-            size = os.fstat(f.fileno()).st_size
-            if size == 0:
-                raise ValueError(f"{path}: empty file, expected a .npy array")
-            head = f.read(4)
-            if head in (_ZIP_MAGIC, _EMPTY_ZIP_MAGIC):
+        with f:
+            if f.read(4) in (_ZIP_MAGIC, _EMPTY_ZIP_MAGIC):
                 raise ValueError(f"{path}: not a .npy file (it is a zip archive, e.g. an .npz)")
             f.seek(0)
             return _read_array(f, str(path), limits, kinds, size, [limits.max_total_bytes])
@@ -265,10 +328,16 @@ def read_npz(
     limits: ReadLimits = DEFAULT_LIMITS,
     kinds: frozenset[str] = ALLOWED_KINDS,
 ) -> dict[str, NDArray]:
-    """All arrays of an ``.npz`` archive, read safely: every member must be a real ``.npy`` (checked as
-    :func:`read_npy`), stored or deflated, not encrypted, unique; declared sizes and compression
-    ratios are checked from the zip directory before decompressing, and decompression stops at the
-    declared size.
+    """All arrays of an ``.npz`` archive, read safely: the archive must be a regular file (not a
+    directory, pipe or device) within ``limits.max_file_bytes``; every member must be a real ``.npy``
+    (checked as :func:`read_npy`), stored or deflated, not encrypted, unique; declared sizes and
+    compression ratios are checked from the zip directory before decompressing, and decompression
+    stops at the declared size.
+
+    Args:
+        kinds: the dtype kinds accepted (:data:`ALLOWED_KINDS` by default); a caller whose own checks
+            name the key of a wrong dtype may pass more (objects and structured dtypes are always
+            refused).
 
     Returns:
         ``{key: array}`` with keys as :func:`numpy.savez` names them (member name without ``.npy``).
@@ -280,83 +349,85 @@ def read_npz(
     import zlib
 
     path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: file not found")
-    try:
-        with open(path, "rb") as f:
+    f, _ = _open_regular(path, "an .npz archive", limits)
+    with f:
+        try:
             magic = f.read(4)
-    except OSError as e:
-        raise ValueError(f"{path}: cannot read ({e.strerror or e})") from None
-    if not magic:
-        raise ValueError(f"{path}: empty file, expected an .npz archive")
-    if magic not in (_ZIP_MAGIC, _EMPTY_ZIP_MAGIC):
-        what = "a single .npy array" if magic == _NPY_MAGIC[:4] else "unknown content"
-        raise ValueError(f"{path}: not an .npz archive ({what})")
-    try:
-        zf = zipfile.ZipFile(path)
-    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, NotImplementedError) as e:
-        raise ValueError(f"{path}: corrupt or truncated .npz file ({type(e).__name__}: {e})") from None
+            f.seek(0)
+        except OSError as e:
+            raise ValueError(f"{path}: cannot read ({e.strerror or e})") from None
+        if magic not in (_ZIP_MAGIC, _EMPTY_ZIP_MAGIC):
+            what = "a single .npy array" if magic == _NPY_MAGIC[:4] else "unknown content"
+            raise ValueError(f"{path}: not an .npz archive ({what})")
+        try:
+            zf = zipfile.ZipFile(f)
+        except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, NotImplementedError) as e:
+            raise ValueError(f"{path}: corrupt or truncated .npz file ({type(e).__name__}: {e})") from None
+        with zf:
+            return _read_members(zf, path, limits, kinds)
+
+
+def _read_members(
+    zf: zipfile.ZipFile, path: Path, limits: ReadLimits, kinds: frozenset[str]
+) -> dict[str, NDArray]:
+    import zipfile
+    import zlib
+
     out: dict[str, NDArray] = {}
-    with zf:
-        infos = zf.infolist()
-        if len(infos) > limits.max_members:
-            raise ValueError(f"{path}: {len(infos)} members, more than the limit of {limits.max_members}")
-        declared = 0
-        for info in infos:
-            where = f"{path}: member {info.filename!r}"
-            if info.is_dir() or not info.filename.endswith(".npy"):
-                raise ValueError(f"{where}: not a .npy array (expected <key>.npy members only)")
-            if info.flag_bits & 0x1:
-                raise ValueError(f"{where}: encrypted members are refused")
-            if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
-                raise ValueError(
-                    f"{where}: compression method {info.compress_type} refused (expected stored or deflated)"
-                )
-            key = info.filename[: -len(".npy")]
-            if key in out:
-                raise ValueError(f"{where}: appears twice in the archive")
-            out[key] = np.empty(0)  # placeholder: marks the name as seen
-            declared += info.file_size
-            if info.file_size > limits.max_array_bytes + limits.max_header_bytes + 16:
-                raise ValueError(
-                    f"{where}: declares {info.file_size:,} bytes uncompressed, more than the "
-                    f"{limits.max_array_bytes:,}-byte limit of one array"
-                )
-            if declared > limits.max_total_bytes + len(infos) * (limits.max_header_bytes + 16):
-                raise ValueError(
-                    f"{where}: the members declare {declared:,} bytes uncompressed in all, more than the "
-                    f"{limits.max_total_bytes:,}-byte limit of one file"
-                )
-            if (
-                info.compress_type == zipfile.ZIP_DEFLATED
-                and info.file_size > limits.ratio_floor
-                and info.file_size > limits.max_ratio * max(info.compress_size, 1)
-            ):
-                raise ValueError(
-                    f"{where}: compression ratio {info.file_size / max(info.compress_size, 1):,.0f}:1 "
-                    f"({info.file_size:,} bytes from {info.compress_size:,}) is above the limit of "
-                    f"{limits.max_ratio}:1 (a zip bomb?)"
-                )
-        budget = [limits.max_total_bytes]
-        for info in infos:
-            where = f"{path}: member {info.filename!r}"
-            try:
-                with zf.open(info) as member:
-                    arr = _read_member(member, where, limits, kinds, info.file_size, budget)
-            except ValueError:
-                raise
-            except (
-                zipfile.BadZipFile,
-                zlib.error,
-                EOFError,
-                OSError,
-                RuntimeError,
-                NotImplementedError,
-            ) as e:
-                raise ValueError(
-                    f"{where}: corrupt or truncated .npz file ({type(e).__name__}: {e})"
-                ) from None
-            out[info.filename[: -len(".npy")]] = arr
+    infos = zf.infolist()
+    if len(infos) > limits.max_members:
+        raise ValueError(f"{path}: {len(infos)} members, more than the limit of {limits.max_members}")
+    declared = 0
+    for info in infos:
+        where = f"{path}: member {info.filename!r}"
+        if info.is_dir() or not info.filename.endswith(".npy"):
+            raise ValueError(f"{where}: not a .npy array (expected <key>.npy members only)")
+        if info.flag_bits & 0x1:
+            raise ValueError(f"{where}: encrypted members are refused")
+        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+            raise ValueError(
+                f"{where}: compression method {info.compress_type} refused (expected stored or deflated)"
+            )
+        key = info.filename[: -len(".npy")]
+        if key in out:
+            raise ValueError(
+                f"{where}: appears twice in the archive (several members named {info.filename!r}: a "
+                "tampered file)"
+            )
+        out[key] = np.empty(0)  # placeholder: marks the name as seen
+        declared += info.file_size
+        if info.file_size > limits.max_array_bytes + limits.max_header_bytes + 16:
+            raise ValueError(
+                f"{where}: declares {info.file_size:,} bytes uncompressed, more than the "
+                f"{limits.max_array_bytes:,}-byte limit of one array (it inflates to {info.file_size} "
+                f"bytes from {info.compress_size:,})"
+            )
+        if declared > limits.max_total_bytes + len(infos) * (limits.max_header_bytes + 16):
+            raise ValueError(
+                f"{where}: the members declare {declared:,} bytes uncompressed in all, more than the "
+                f"{limits.max_total_bytes:,}-byte limit of one file"
+            )
+        if (
+            info.compress_type == zipfile.ZIP_DEFLATED
+            and info.file_size > limits.ratio_floor
+            and info.file_size > limits.max_ratio * max(info.compress_size, 1)
+        ):
+            raise ValueError(
+                f"{where}: compression ratio {info.file_size / max(info.compress_size, 1):,.0f}:1 "
+                f"({info.file_size:,} bytes from {info.compress_size:,}) is above the limit of "
+                f"{limits.max_ratio}:1 (a zip bomb?)"
+            )
+    budget = [limits.max_total_bytes]
+    for info in infos:
+        where = f"{path}: member {info.filename!r}"
+        try:
+            with zf.open(info) as member:
+                arr = _read_member(member, where, limits, kinds, info.file_size, budget)
+        except ValueError:
+            raise
+        except (zipfile.BadZipFile, zlib.error, EOFError, OSError, RuntimeError, NotImplementedError) as e:
+            raise ValueError(f"{where}: corrupt or truncated .npz file ({type(e).__name__}: {e})") from None
+        out[info.filename[: -len(".npy")]] = arr
     return out
 
 
@@ -401,9 +472,33 @@ class _CountingReader:
 # --------------------------------------------------------------------------- checks of read values
 
 
+def first_out_of_range(arr: NDArray, low: int, high: int) -> tuple[int, ...] | None:
+    """The index of the first element of the integer array ``arr`` outside ``[low, high]``, or ``None``.
+
+    Compared exactly in the array's own dtype (no cast: uint64 values ≥ 2**63 and bounds beyond the
+    dtype's range are handled as the integers they are).
+    """
+    arr = np.asarray(arr)
+    if arr.dtype.kind not in "iu":
+        raise TypeError(f"first_out_of_range: expected an integer array, got dtype {arr.dtype}")
+    low, high = int(low), int(high)
+    if not arr.size or (low <= int(arr.min()) and int(arr.max()) <= high):  # exact, in the own dtype
+        return None
+    info = np.iinfo(arr.dtype)
+    bad = np.zeros(arr.shape, dtype=bool)
+    if low > info.max or high < info.min:
+        bad[...] = True
+    else:
+        if low > info.min:
+            bad |= arr < arr.dtype.type(low)
+        if high < info.max:
+            bad |= arr > arr.dtype.type(high)
+    return tuple(int(i) for i in np.argwhere(bad)[0])
+
+
 def check_int_range(arr: NDArray, where: str, low: int, high: int) -> NDArray[np.int64]:
     """Check that ``arr`` holds integers in ``[low, high]`` — compared in the array's own dtype, before
-    any cast — and return them as int64.
+    any cast (:func:`first_out_of_range`) — and return them as int64.
 
     Any integer dtype (int8 … uint64) is accepted; bool and float arrays are refused (ids are
     integers), as are values that an int64 cast would wrap (uint64 ≥ 2**63).
@@ -415,24 +510,12 @@ def check_int_range(arr: NDArray, where: str, low: int, high: int) -> NDArray[np
     if arr.dtype.kind not in "iu":
         raise ValueError(f"{where}: expected integers, got dtype {arr.dtype}")
     low, high = int(low), min(int(high), int(np.iinfo(np.int64).max))
-    if arr.size:
-        info = np.iinfo(arr.dtype)
-        lo_v, hi_v = int(arr.min()), int(arr.max())  # exact, in the array's own dtype
-        if lo_v < low or hi_v > high:
-            bad = np.zeros(arr.shape, dtype=bool)
-            if low > info.max:
-                bad[...] = True
-            elif low > info.min:
-                bad |= arr < arr.dtype.type(low)
-            if high < info.min:
-                bad[...] = True
-            elif high < info.max:
-                bad |= arr > arr.dtype.type(high)
-            idx = tuple(int(i) for i in np.argwhere(bad)[0])
-            at = idx[0] if len(idx) == 1 else idx
-            raise ValueError(
-                f"{where}: expected integers in [{low}, {high}], found {int(arr[idx])} at index {at}"
-            )
+    idx = first_out_of_range(arr, low, high)
+    if idx is not None:
+        at = idx[0] if len(idx) == 1 else idx
+        raise ValueError(
+            f"{where}: expected integers in [{low}, {high}], found {int(arr[idx])} at index {at}"
+        )
     return arr.astype(np.int64)
 
 

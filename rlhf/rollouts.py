@@ -36,8 +36,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-import zipfile
-import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,7 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rlhf.datasets import PreferenceDataset, check_labels
-from rlhf.io import write_npz
+from rlhf.io import ReadLimits, loads_json, read_npz, write_npz
 from rlhf.planning import DEFAULT_GAMMA, PolicyEvaluator
 from rlhf.segments import DEFAULT_SEGMENT_LENGTH, Segments
 
@@ -79,6 +77,8 @@ DEFAULT_INFO_KEYS: tuple[str, ...] = ("features",)
 """Per-step ``info`` entries recorded when present (the reward features φ of the delivery domain)."""
 MAX_NPZ_BYTES = 8 << 30
 """Largest total uncompressed size :meth:`RolloutSegments.load` accepts (8 GiB)."""
+MAX_NPZ_MEMBERS = 1024
+"""Most arrays in one rollout ``.npz`` (each declared ``info`` entry adds one per segment set)."""
 
 Pairing = Literal["auto", "same_start", "random"]
 PAIRINGS: tuple[str, ...] = ("auto", "same_start", "random")
@@ -728,65 +728,21 @@ def _metadata_from(arr: NDArray[Any], path: Path) -> dict[str, Any]:
     if arr.shape != (1,) or arr.dtype.kind != "U":
         raise ValueError(f"{path}: metadata must be one JSON string, got {arr.dtype} {arr.shape}")
     try:
-        meta = json.loads(str(arr[0]))
-    except (json.JSONDecodeError, RecursionError) as e:
-        raise ValueError(f"{path}: metadata is not valid JSON ({type(e).__name__})") from None
+        meta = loads_json(str(arr[0]), "metadata")
+    except ValueError as e:
+        raise ValueError(f"{path}: metadata is not valid JSON ({e})") from None
     if not isinstance(meta, dict):
         raise ValueError(f"{path}: metadata must be a JSON object, got {type(meta).__name__}")
     return meta
 
 
 def _read_npz(path: Path, max_bytes: int) -> dict[str, NDArray[Any]]:
-    """Every array of an ``.npz``, with each member's ``.npy`` header checked against its size first."""
+    """Every array of a rollout ``.npz``, read as a hostile file (:func:`rlhf.io.read_npz`) with
+    ``max_bytes`` bounding the arrays together (and so each of them)."""
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file")
-    with open(path, "rb") as f:
-        magic = f.read(4)
-    if magic != b"PK\x03\x04":
-        raise ValueError(f"{path}: not an .npz archive")
-    try:
-        with zipfile.ZipFile(path) as zf:
-            infos = zf.infolist()
-            total = sum(i.file_size for i in infos)
-            if total > max_bytes:
-                raise ValueError(f"{path}: {total} bytes uncompressed, more than the limit of {max_bytes}")
-            for info in infos:
-                if not info.filename.endswith(".npy"):
-                    raise ValueError(f"{path}: member {info.filename!r} is not an .npy array")
-                with zf.open(info) as member:
-                    version = np.lib.format.read_magic(member)
-                    if version == (1, 0):
-                        shape, _, dtype = np.lib.format.read_array_header_1_0(member)
-                    elif version == (2, 0):
-                        shape, _, dtype = np.lib.format.read_array_header_2_0(member)
-                    else:
-                        raise ValueError(f"{path}: member {info.filename!r} has .npy version {version}")
-                if dtype.hasobject:
-                    raise ValueError(
-                        f"{path}: contains pickled objects, which are refused (allow_pickle=False)"
-                    )
-                claimed = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-                if claimed > info.file_size:
-                    raise ValueError(
-                        f"{path}: member {info.filename!r} claims {claimed} bytes of data but holds {info.file_size}"
-                    )
-        with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
-    except ValueError as e:
-        if str(e).startswith(str(path)):
-            raise
-        raise ValueError(f"{path}: corrupt or truncated .npz file ({e})") from None
-    except (
-        zipfile.BadZipFile,
-        zlib.error,
-        EOFError,
-        OSError,
-        KeyError,
-        MemoryError,
-        RecursionError,
-        TypeError,
-    ) as e:
-        raise ValueError(f"{path}: corrupt or truncated .npz file ({type(e).__name__}: {e})") from None
+    limits = ReadLimits(max_array_bytes=max_bytes, max_total_bytes=max_bytes, max_members=MAX_NPZ_MEMBERS)
+    return read_npz(path, limits=limits)
 
 
 def _load_versioned(path: Path, kind: str, max_bytes: int) -> dict[str, NDArray[Any]]:

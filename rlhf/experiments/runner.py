@@ -51,7 +51,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from rlhf.io import read_json, write_json
+from rlhf.io import json_default, read_json, write_json
 
 Backend = Literal["serial", "process", "ray"]
 BACKENDS: tuple[str, ...] = ("serial", "process", "ray")
@@ -133,9 +133,7 @@ def _jsonable(result: Any, cell: Mapping[str, Any]) -> dict[str, Any]:
         raise TypeError(
             f"cell {dict(cell)!r}: the cell function returned {type(result).__name__}, expected a dict"
         )
-    from rlhf.io import _json_default
-
-    return json.loads(json.dumps(dict(result), default=_json_default))
+    return json.loads(json.dumps(dict(result), default=json_default))
 
 
 # --------------------------------------------------------------------------- workers

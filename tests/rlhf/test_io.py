@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import stat
 from pathlib import Path
 
@@ -149,3 +150,84 @@ def test_read_npy_and_npz_round_trip_and_limits(tmp_path: Path) -> None:
         read_npz(tmp_path / "a.npz", kinds=frozenset("if"))
     with pytest.raises(ValueError, match="max_members: expected a positive integer"):
         ReadLimits(max_members=0)
+
+
+# --------------------------------------------------------------------------- what the readers open
+
+from rlhf.io import first_out_of_range, json_default  # noqa: E402
+
+
+@pytest.mark.parametrize("reader, expected", [(read_npy, "a .npy array"), (read_npz, "an .npz archive")])
+def test_readers_open_only_regular_files_within_the_size_limit(tmp_path: Path, reader, expected) -> None:
+    folder = tmp_path / "folder.npz"
+    folder.mkdir()
+    fifo = tmp_path / "fifo.npz"
+    os.mkfifo(fifo)  # no writer: an open that waited for one would hang here
+    device = tmp_path / "device.npz"
+    device.symlink_to("/dev/zero")
+    for path, problem in (
+        (folder, "is a directory"),
+        (fifo, r"not a regular file \(a pipe or a device\?\)"),
+        (device, r"not a regular file \(a pipe or a device\?\)"),
+    ):
+        with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: {problem}, expected {expected}$"):
+            reader(path)
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(tmp_path / 'missing.npz'))}: file not found$"):
+        reader(tmp_path / "missing.npz")
+    good = tmp_path / "good"
+    if reader is read_npy:
+        np.save(good, np.arange(10))
+        good = good.with_suffix(".npy")
+    else:
+        np.savez(good, x=np.arange(10))
+        good = good.with_suffix(".npz")
+    size = good.stat().st_size
+    assert len(np.atleast_1d(reader(good, limits=ReadLimits(max_file_bytes=size)))) > 0
+    with pytest.raises(
+        ValueError, match=rf"{size:,} bytes, more than the {size - 1:,}-byte limit of one file"
+    ):
+        reader(good, limits=ReadLimits(max_file_bytes=size - 1))
+    for bad in (0, -1, True, 1.5):
+        with pytest.raises(ValueError, match="max_file_bytes: expected a positive integer"):
+            ReadLimits(max_file_bytes=bad)  # type: ignore[arg-type]
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    dtype=st.sampled_from(INT_DTYPES),
+    data=st.data(),
+    low=st.integers(-(2**65), 2**65),
+    span=st.integers(-4, 2**66),
+)
+def test_first_out_of_range_is_the_first_index_in_c_order(
+    dtype: str, data: st.DataObject, low: int, span: int
+) -> None:
+    """Exact in every dtype, for bounds inside and outside the dtype's range (nothing is capped)."""
+    info = np.iinfo(dtype)
+    rows = data.draw(st.integers(0, 3))
+    values = data.draw(
+        st.lists(st.integers(int(info.min), int(info.max)), min_size=2 * rows, max_size=2 * rows)
+    )
+    arr = np.array(values, dtype=dtype).reshape(rows, 2)
+    high = low + span
+    bad = [i for i, v in enumerate(values) if not low <= v <= high]
+    assert first_out_of_range(arr, low, high) == (divmod(bad[0], 2) if bad else None)
+
+
+def test_first_out_of_range_takes_only_integers() -> None:
+    with pytest.raises(TypeError, match="expected an integer array, got dtype float64"):
+        first_out_of_range(np.zeros(2), 0, 1)
+
+
+def test_json_default_writes_numpy_values_and_paths_only() -> None:
+    import json
+
+    data = {"a": np.float32(0.5), "b": np.arange(3, dtype=np.uint8), "c": Path("x/y"), "d": np.bool_(True)}
+    assert json.loads(json.dumps(data, default=json_default)) == {
+        "a": 0.5,
+        "b": [0, 1, 2],
+        "c": "x/y",
+        "d": True,
+    }
+    with pytest.raises(TypeError, match="cannot write set as JSON"):
+        json.dumps({"s": {1}}, default=json_default)
