@@ -1,41 +1,21 @@
-"""JSON from untrusted sources, bounded before it is parsed.
+"""JSON from untrusted sources (request bodies), bounded before it is parsed.
 
 Python's ``json`` parser recurses once per nesting level: a body of 5,000 ``[`` raises
 ``RecursionError`` (an HTTP 500 in a web app) and a deep document can exhaust the stack. Here the size
-and the nesting depth are measured first, with a linear scan that ignores brackets inside strings, and
-only a document within both bounds is handed to :func:`json.loads`. ``NaN`` and ``Infinity`` (which the
-standard library accepts but JSON does not) are refused too.
+in bytes is bounded and the bytes decoded; the nesting depth (measured first, in linear time, ignoring
+brackets inside strings) and the parse (``NaN`` and ``Infinity`` refused) are :func:`rlhf.io.loads_json`'s.
 """
 
 from __future__ import annotations
 
-import json
-import re
 from typing import Any
 
-_STRING = re.compile(r'"(?:[^"\\]|\\.)*"', re.DOTALL)
-_BRACKET = re.compile(r"[\[\]{}]")
+from rlhf.io import json_depth, loads_json
 
+__all__ = ["loads_bounded", "nesting_depth"]
 
-def nesting_depth(text: str) -> int:
-    """The deepest nesting of ``[``/``{`` in ``text``, not counting brackets inside JSON strings.
-
-    Linear in ``len(text)``; exact for valid JSON, and never an underestimate for invalid text (an
-    unterminated string's brackets are counted), so a bound checked with it holds for whatever the
-    parser would accept.
-    """
-    depth = deepest = 0
-    for m in _BRACKET.finditer(_STRING.sub("", text)):
-        if m.group() in "[{":
-            depth += 1
-            deepest = max(deepest, depth)
-        else:
-            depth -= 1
-    return deepest
-
-
-def _no_constants(name: str) -> Any:
-    raise ValueError(f"{name} is not a JSON number")
+nesting_depth = json_depth
+"""The deepest nesting of ``[``/``{`` in a JSON text (:func:`rlhf.io.json_depth`)."""
 
 
 def loads_bounded(data: bytes | str, *, max_depth: int, max_bytes: int) -> Any:
@@ -55,14 +35,5 @@ def loads_bounded(data: bytes | str, *, max_depth: int, max_bytes: int) -> Any:
             raise ValueError("the JSON document is not valid UTF-8") from None
     else:
         text = data
-    depth = nesting_depth(text)
-    if depth > max_depth:
-        raise ValueError(
-            f"the JSON document is nested {depth} levels deep, more than the {max_depth} accepted"
-        )
-    try:
-        return json.loads(text, parse_constant=_no_constants)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"not valid JSON ({e.msg} at line {e.lineno}, column {e.colno})") from None
-    except (ValueError, RecursionError) as e:  # NaN/Infinity; an int too long to convert; belt and braces
-        raise ValueError(f"not valid JSON ({e})") from None
+    # A text of max_bytes bytes has at most max_bytes characters: the size bound above is the one.
+    return loads_json(text, "the JSON document", max_chars=max_bytes, max_depth=max_depth)

@@ -7,6 +7,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import stat
 import tempfile
 from dataclasses import dataclass
@@ -555,12 +556,25 @@ def loads_json(
         raise ValueError(f"{where}: not valid JSON ({e})") from None
 
 
-def json_depth(text: str) -> int:
-    """The deepest nesting of ``[``/``{`` in JSON ``text``, ignoring brackets inside strings (vectorised)."""
-    import re
+_JSON_STRING = re.compile(r'"(?:(?=([^"\\]+))\1|\\.)*(")?', re.DOTALL)
+"""A JSON string literal: runs of plain characters, each taken whole (the lookahead and backreference
+make the run atomic, so the scan is linear), or escapes; group 2 is the closing quote, absent where the
+string runs unterminated to the end of the text."""
 
-    # Remove string literals (escapes included), then count brackets with a running sum.
-    bare = re.sub(r'"(?:[^"\\]|\\.)*"?', "", text)
+
+def _drop_closed_string(m: re.Match[str]) -> str:
+    return "" if m.group(2) is not None else m.group(0)
+
+
+def json_depth(text: str) -> int:
+    """The deepest nesting of ``[``/``{`` in JSON ``text``, not counting brackets inside strings.
+
+    Linear in ``len(text)`` (vectorised count). Exact for valid JSON, and never an underestimate for
+    invalid text (an unterminated string's brackets count), so a bound checked with it holds for
+    whatever the parser would accept.
+    """
+    # Remove closed string literals (escapes included), then count brackets with a running sum.
+    bare = _JSON_STRING.sub(_drop_closed_string, text)
     codes = np.frombuffer(bare.encode("utf-8", "replace"), dtype=np.uint8)
     step = np.zeros(codes.shape, dtype=np.int64)
     step[(codes == ord("[")) | (codes == ord("{"))] = 1
