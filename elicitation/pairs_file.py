@@ -25,9 +25,9 @@ from rlhf.segments import Segments
 MAX_FILE_BYTES = 256 * 2**20
 """Largest pairs file accepted."""
 MAX_MEMBER_BYTES = 128 * 2**20
-"""Largest uncompressed member (one array) accepted."""
+"""Largest data of one array accepted."""
 MAX_TOTAL_BYTES = 256 * 2**20
-"""Largest uncompressed size of the members read, together."""
+"""Largest data of all arrays of the file together."""
 MAX_METADATA_CHARS = 4 * 2**20
 """Longest ``metadata`` JSON text (4 Mi characters: 16 MiB as the UTF-32 of its ``.npy``)."""
 MAX_METADATA_DEPTH = 64
