@@ -33,8 +33,8 @@ sys.path.insert(0, str(ROOT))
 
 from delivery_env import compile_board, delivery_task, generate_random_board, load_reference_mdp  # noqa: E402
 from delivery_env.mdp import DeliveryMDP  # noqa: E402
+from rlhf.evaluation import PolicyEvaluator  # noqa: E402
 from rlhf.planning import (  # noqa: E402
-    PolicyEvaluator,
     max_entropy_optimal_policy,
     policy_evaluation,
     uniform_random_policy,

@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 from rlhf.datasets import PreferenceDataset, check_labels
 from rlhf.io import DEFAULT_LIMITS, ReadLimits, check_int_range, read_npy
 from rlhf.segments import Segments
+from rlhf.types import TabularMDP
 
 PAIRS_SUFFIX = "_full_filtered_segment_pairs.npy"
 LABELS_SUFFIX = "_full_filtered_Y.npy"
@@ -93,7 +94,7 @@ def unpaired_human_files(folder: str | os.PathLike[str]) -> list[Path]:
     return sorted(out)
 
 
-def load_npy(path: str | os.PathLike[str], *, limits: ReadLimits = DEFAULT_LIMITS) -> NDArray:
+def load_npy(path: str | os.PathLike[str], *, limits: ReadLimits = DEFAULT_LIMITS) -> NDArray[Any]:
     """Read one ``.npy`` array as a hostile file (:func:`rlhf.io.read_npy`: no pickles, a bounded header,
     plain bool/int/float/str dtypes, shape × itemsize bounded and checked against the file size).
 
@@ -104,7 +105,7 @@ def load_npy(path: str | os.PathLike[str], *, limits: ReadLimits = DEFAULT_LIMIT
     return read_npy(path, limits=limits)
 
 
-def _deterministic_successors(mdp: Any) -> NDArray[np.int64]:
+def _deterministic_successors(mdp: TabularMDP) -> NDArray[np.int64]:
     """``(S, A)``: the unique successor of every (state, action); ``ValueError`` if the MDP is stochastic."""
     p = np.asarray(mdp.transition_matrix, dtype=np.float64)
     if p.ndim != 3 or p.shape[0] != p.shape[2]:
@@ -112,13 +113,14 @@ def _deterministic_successors(mdp: Any) -> NDArray[np.int64]:
     nxt = p.argmax(axis=2)
     if not np.all(np.abs(p.max(axis=2) - 1.0) <= 1e-12):
         raise ValueError("the human-data importer needs a deterministic MDP (every P(s'|s,a) is 0 or 1)")
-    return nxt.astype(np.int64)
+    out: NDArray[np.int64] = nxt.astype(np.int64)
+    return out
 
 
 def segments_from_moves(
     cells: NDArray[np.integer],
     moves: NDArray[np.integer],
-    mdp: Any,
+    mdp: TabularMDP,
     grid_shape: tuple[int, int],
     where: str = "segments",
 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
@@ -205,7 +207,7 @@ def segments_from_moves(
 
 
 def load_human_condition(
-    folder: str | os.PathLike[str], condition: str, mdp: Any, grid_shape: tuple[int, int]
+    folder: str | os.PathLike[str], condition: str, mdp: TabularMDP, grid_shape: tuple[int, int]
 ) -> PreferenceDataset:
     """Load one condition of the published human data as a :class:`PreferenceDataset`.
 
@@ -264,7 +266,7 @@ def load_human_condition(
 
 
 def load_human_data(
-    folder: str | os.PathLike[str], mdp: Any, grid_shape: tuple[int, int]
+    folder: str | os.PathLike[str], mdp: TabularMDP, grid_shape: tuple[int, int]
 ) -> dict[str, PreferenceDataset]:
     """Every condition of :func:`find_human_conditions` as ``condition -> PreferenceDataset``.
 

@@ -29,15 +29,17 @@ Labelers are callables ``(first, second) -> labels (N,)`` with ``labels = P(firs
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 import scipy.special
 from numpy.typing import NDArray
 
+from rlhf.arrays import readonly
 from rlhf.datasets import PreferenceDataset
 from rlhf.planning import DEFAULT_GAMMA, value_iteration
 from rlhf.segments import DEFAULT_SEGMENT_LENGTH, Segments, sample_pairs
+from rlhf.types import MDPArrays, TabularMDP, as_tabular_mdp
 
 LabelModel = Literal["regret", "partial_return"]
 Noise = Literal["noiseless", "stochastic"]
@@ -46,12 +48,6 @@ NOISE_MODELS: tuple[str, ...] = ("noiseless", "stochastic")
 
 DEFAULT_TIE_TOL = 1e-9
 """Relative tolerance under which two segment scores count as tied (label 0.5)."""
-
-
-def _readonly(a: NDArray) -> NDArray:
-    a = np.array(a, dtype=np.float64, copy=True)
-    a.flags.writeable = False
-    return a
 
 
 # --------------------------------------------------------------------------- statistics
@@ -75,17 +71,12 @@ def transition_rewards(
     return fm @ w
 
 
-def _mdp_reward_weights(mdp: Any, reward_weights: NDArray[np.float64] | None) -> NDArray[np.float64]:
+def _reward_weights(arrays: MDPArrays, reward_weights: NDArray[np.float64] | None) -> NDArray[np.float64]:
     if reward_weights is None:
-        reward_weights = getattr(mdp, "reward_weights", None)
-        if reward_weights is None:
+        if arrays.reward_weights is None:
             raise ValueError("reward_weights: not given, and the MDP has no reward_weights attribute")
+        return arrays.reward_weights
     return np.asarray(reward_weights, dtype=np.float64)
-
-
-def _mdp_transition(mdp: Any) -> Any:
-    p = getattr(mdp, "transition_sparse", None)
-    return mdp.transition_matrix if p is None else p
 
 
 def _check_segments(segments: Segments, n_states: int, n_actions: int, name: str = "segments") -> None:
@@ -182,24 +173,28 @@ class SegmentStatistics:
                 f"{np.shape(self.values)} and {np.shape(self.advantages)}"
             )
         for name in ("reward", "values", "advantages"):
-            object.__setattr__(self, name, _readonly(getattr(self, name)))
+            object.__setattr__(self, name, readonly(getattr(self, name), np.float64))
 
     @classmethod
     def from_mdp(
-        cls, mdp: Any, reward_weights: NDArray[np.float64] | None = None, gamma: float = DEFAULT_GAMMA
+        cls,
+        mdp: TabularMDP | MDPArrays,
+        reward_weights: NDArray[np.float64] | None = None,
+        gamma: float = DEFAULT_GAMMA,
     ) -> SegmentStatistics:
         """From any :class:`~rlhf.types.TabularMDP` (``reward_weights`` default: ``mdp.reward_weights``).
 
         ``r = feature_matrix @ w``; V*, A* by :func:`rlhf.planning.value_iteration` on the expected reward
         ``R(s, a) = Σ_s' P(s'|s,a) r(s, a, s')`` (exact linear-solve finish for γ < 1).
         """
-        w = _mdp_reward_weights(mdp, reward_weights)
+        arrays = as_tabular_mdp(mdp)
+        w = _reward_weights(arrays, reward_weights)
         reward = transition_rewards(mdp.feature_matrix, w)
         p = np.asarray(mdp.transition_matrix, dtype=np.float64)
         if p.shape != reward.shape:
             raise ValueError(f"transition_matrix: expected shape {reward.shape}, got {p.shape}")
         reward_matrix = (p * reward).sum(axis=2)
-        res = value_iteration(_mdp_transition(mdp), reward_matrix, mdp.terminal_mask, gamma)
+        res = value_iteration(arrays.transition, reward_matrix, arrays.terminal_mask, gamma)
         return cls(reward, res.values, res.advantages, float(gamma), bool(res.converged), bool(res.diverged))
 
     @property
@@ -238,7 +233,8 @@ class SegmentStatistics:
 
 def boltzmann_probability(delta: NDArray[np.float64], beta: float = 1.0) -> NDArray[np.float64]:
     """``P(first ≻ second) = logistic(β Δ)``, stable for any ``Δ`` (``(N,)`` in, ``(N,)`` out)."""
-    return scipy.special.expit(beta * np.asarray(delta, dtype=np.float64))
+    p: NDArray[np.float64] = scipy.special.expit(beta * np.asarray(delta, dtype=np.float64))
+    return p
 
 
 def noiseless_labels(
@@ -282,7 +278,9 @@ class _Labeler:
         """``(N,)``: the statistic the model prefers larger."""
         raise NotImplementedError
 
-    def _pair_scores(self, first: Segments, second: Segments) -> tuple[NDArray, NDArray]:
+    def _pair_scores(
+        self, first: Segments, second: Segments
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         if not isinstance(first, Segments) or not isinstance(second, Segments):
             raise ValueError("labeler: first and second must be Segments")
         if len(first) != len(second):
@@ -292,7 +290,8 @@ class _Labeler:
     def delta(self, first: Segments, second: Segments) -> NDArray[np.float64]:
         """``(N,)``: ``Δ = score(first) − score(second)``."""
         a, b = self._pair_scores(first, second)
-        return a - b
+        delta: NDArray[np.float64] = a - b
+        return delta
 
     def probabilities(self, first: Segments, second: Segments) -> NDArray[np.float64]:
         """``(N,)``: the Boltzmann model ``P(first ≻ second) = logistic(β Δ)``."""
@@ -335,12 +334,12 @@ class PartialReturnLabeler(_Labeler):
             raise ValueError(f"PartialReturnLabeler: reward must be (S, A, S) or (S, A), got shape {r.shape}")
         if not np.all(np.isfinite(r)):
             raise ValueError("PartialReturnLabeler: reward contains NaN or infinite values")
-        object.__setattr__(self, "reward", _readonly(r))
+        object.__setattr__(self, "reward", readonly(r, np.float64))
 
     @classmethod
     def from_mdp(
         cls,
-        mdp: Any,
+        mdp: TabularMDP | MDPArrays,
         reward_weights: NDArray[np.float64] | None = None,
         gamma: float | None = None,
         *,
@@ -355,7 +354,7 @@ class PartialReturnLabeler(_Labeler):
         undiscounted, Eq. 2).
         """
         del gamma
-        w = _mdp_reward_weights(mdp, reward_weights)
+        w = _reward_weights(as_tabular_mdp(mdp), reward_weights)
         return cls(
             transition_rewards(mdp.feature_matrix, w), noise=noise, beta=beta, rng=rng, tie_tol=tie_tol
         )
@@ -388,12 +387,12 @@ class RegretLabeler(_Labeler):
             raise ValueError(
                 f"RegretLabeler: optimal advantages must be <= 0 (A* = Q* − V*), found {adv.max():.6g}"
             )
-        object.__setattr__(self, "advantages", _readonly(adv))
+        object.__setattr__(self, "advantages", readonly(adv, np.float64))
 
     @classmethod
     def from_mdp(
         cls,
-        mdp: Any,
+        mdp: TabularMDP | MDPArrays,
         reward_weights: NDArray[np.float64] | None = None,
         gamma: float = DEFAULT_GAMMA,
         *,
@@ -425,7 +424,7 @@ class RegretLabeler(_Labeler):
 
 
 def make_synthetic_dataset(
-    mdp: Any,
+    mdp: TabularMDP | MDPArrays,
     n_pairs: int,
     rng: np.random.Generator,
     *,
@@ -463,18 +462,19 @@ def make_synthetic_dataset(
         raise ValueError(f"label_model must be one of {LABEL_MODELS}, got {label_model!r}")
     if not isinstance(rng, np.random.Generator):
         raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    arrays = as_tabular_mdp(mdp)
     labeler: _Labeler
     if label_model == "regret":
-        labeler = RegretLabeler.from_mdp(mdp, reward_weights, gamma, noise=noise, beta=beta)
+        labeler = RegretLabeler.from_mdp(arrays, reward_weights, gamma, noise=noise, beta=beta)
     else:
-        labeler = PartialReturnLabeler.from_mdp(mdp, reward_weights, noise=noise, beta=beta)
+        labeler = PartialReturnLabeler.from_mdp(arrays, reward_weights, noise=noise, beta=beta)
     first, second = sample_pairs(
-        _mdp_transition(mdp),
+        arrays.transition,
         n_pairs,
         rng,
         length=length,
-        start_dist=mdp.initial_state_dist,
-        terminal_mask=mdp.terminal_mask,
+        start_dist=arrays.initial_state_dist,
+        terminal_mask=arrays.terminal_mask,
         exclude_absorbing=exclude_absorbing,
         same_start=same_start,
     )

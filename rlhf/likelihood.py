@@ -41,7 +41,7 @@ DEFAULT_BETA_BOUND = 1e3
 """Search interval ``[−bound, bound]`` of the fitted Boltzmann scale."""
 
 
-def _check_pair(delta: NDArray, labels: NDArray) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def _check_pair(delta: NDArray[Any], labels: NDArray[Any]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     d = np.asarray(delta, dtype=np.float64)
     mu = check_labels(labels)
     if d.shape != mu.shape:

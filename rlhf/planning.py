@@ -2,11 +2,15 @@
 
 Pure functions, arrays in and frozen results out, vectorised over ``(S, A, S)`` arrays:
 
-* :func:`value_iteration` — Q*, V*, A* for γ ≤ 1 with terminal states;
-* :func:`max_entropy_optimal_policy` / :func:`greedy_policy` — uniform over (near-)optimal actions;
-* :func:`policy_evaluation` — exact, by one linear solve;
-* :func:`expected_return`, :func:`uniform_random_policy`, :func:`scaled_return`, and
-  :class:`PolicyEvaluator`, which caches J(π*) and J(uniform) for repeated scoring.
+* :func:`value_iteration` — Q*, V*, A* for γ ≤ 1 with terminal states; :func:`policy_iteration` and
+  :func:`optimal_q_values` — exact Q* for γ < 1;
+* :func:`greedy_policy` — **the** meaning of "greedy" in ``rlhf``: uniform over the actions within
+  :data:`GREEDY_TIE_TOL` of the maximum (:func:`max_entropy_optimal_policy` is the thesis' name for it
+  applied to Q*, §5); :func:`argmax_policy` is the deterministic first-index argmax;
+* :func:`policy_evaluation` — exact, by one linear solve; :func:`solve_policy_systems` is the one
+  linear-solve core (policy evaluation, policy iteration and the successor features all call it);
+* :func:`expected_return`, :func:`uniform_random_policy`, :func:`scaled_return`
+  (:class:`rlhf.evaluation.PolicyEvaluator` caches J(π*) and J(uniform) for repeated scoring).
 
 Transition matrices may be dense ``(S, A, S)`` arrays or ``scipy.sparse`` matrices of shape
 ``(S·A, S)`` (row ``s·A + a``), which is what makes 10,000-state boards fast.
@@ -23,111 +27,34 @@ somewhere (a reachable loop that pays reward) and says so with ``converged=False
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Union
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
-from scipy.sparse import csgraph
 
-Transition = Union[NDArray[np.float64], sp.spmatrix, sp.sparray]
+from rlhf.arrays import (
+    DENSE_LIMIT,
+    Transition,
+    as_transition,
+    check_gamma,
+    check_policy,
+    check_reward,
+    check_terminal_mask,
+    check_vector,
+)
+from rlhf.chains import FIRST_DIVERGENCE_CHECK, DivergenceWatch, improper_states, policy_transition
+from rlhf.types import PolicyTable
 
 DEFAULT_GAMMA = 0.999
 """Evaluation discount of the reference code (REFERENCE A5)."""
 
-#: Dense linear solves up to this many states; sparse LU above.
-_DENSE_LIMIT = 1500
+GREEDY_TIE_TOL = 1e-6
+"""Actions whose value is within this of the maximum count as tied in :func:`greedy_policy`."""
 
 
 class NonTerminatingPolicyError(ValueError):
     """At γ = 1, a policy that never terminates from some start state has no finite value."""
-
-
-# --------------------------------------------------------------------------- validation
-
-
-def _as_transition(transition: Transition, n_actions: int | None = None) -> tuple[Transition, int, int]:
-    """Validate a transition matrix; return it with ``(S, A)``."""
-    if sp.issparse(transition):
-        rows, s_count = transition.shape
-        if n_actions is None:
-            if rows % s_count:
-                raise ValueError(
-                    f"transition_matrix: sparse shape {transition.shape} is not (S*A, S) for an integer A"
-                )
-            n_actions = rows // s_count
-        if rows != s_count * n_actions:
-            raise ValueError(
-                f"transition_matrix: sparse shape {transition.shape}, expected ({s_count}*{n_actions}, {s_count})"
-            )
-        csr = sp.csr_matrix(transition)
-        if csr.nnz and (csr.data.min() < 0 or not np.all(np.isfinite(csr.data))):
-            raise ValueError("transition_matrix: probabilities must be finite and non-negative")
-        sums = np.asarray(csr.sum(axis=1)).ravel()
-        bad = np.flatnonzero(np.abs(sums - 1.0) > 1e-8)
-        if bad.size:
-            s, a = divmod(int(bad[0]), n_actions)
-            raise ValueError(
-                f"transition_matrix: probabilities of (state {s}, action {a}) sum to {sums[bad[0]]:.6g}, expected 1"
-            )
-        return csr, s_count, n_actions
-    p = np.asarray(transition, dtype=np.float64)
-    if p.ndim != 3 or p.shape[0] != p.shape[2]:
-        raise ValueError(f"transition_matrix: expected shape (S, A, S), got {p.shape}")
-    if not np.all(np.isfinite(p)) or (p < 0).any():
-        raise ValueError("transition_matrix: probabilities must be finite and non-negative")
-    sums = p.sum(axis=2)
-    bad_sa = np.argwhere(np.abs(sums - 1.0) > 1e-8)
-    if bad_sa.size:
-        s, a = bad_sa[0]
-        raise ValueError(
-            f"transition_matrix: probabilities of (state {s}, action {a}) sum to {sums[s, a]:.6g}, expected 1"
-        )
-    return p, p.shape[0], p.shape[1]
-
-
-def _check_vector(name: str, v: NDArray, n: int, dtype: type = np.float64) -> NDArray:
-    arr: NDArray = np.asarray(v, dtype=dtype)
-    if arr.shape != (n,):
-        raise ValueError(f"{name}: expected shape ({n},), got {arr.shape}")
-    return arr
-
-
-def _check_reward(reward_matrix: NDArray, s_count: int, a_count: int) -> NDArray[np.float64]:
-    r = np.asarray(reward_matrix, dtype=np.float64)
-    if r.shape != (s_count, a_count):
-        raise ValueError(f"reward_matrix: expected shape ({s_count}, {a_count}), got {r.shape}")
-    if not np.all(np.isfinite(r)):
-        raise ValueError("reward_matrix: contains NaN or infinite values")
-    return r
-
-
-def _check_policy(policy: NDArray, s_count: int, a_count: int) -> NDArray[np.float64]:
-    pi = np.asarray(policy, dtype=np.float64)
-    if pi.shape != (s_count, a_count):
-        raise ValueError(
-            f"policy: expected shape ({s_count}, {a_count}) of action probabilities, got {pi.shape}"
-        )
-    if (pi < 0).any() or not np.all(np.isfinite(pi)):
-        raise ValueError("policy: probabilities must be finite and non-negative")
-    sums = pi.sum(axis=1)
-    bad = np.flatnonzero(np.abs(sums - 1.0) > 1e-8)
-    if bad.size:
-        raise ValueError(f"policy: probabilities of state {bad[0]} sum to {sums[bad[0]]:.6g}, expected 1")
-    return pi
-
-
-def _check_gamma(gamma: float) -> float:
-    if not (0.0 <= gamma <= 1.0):
-        raise ValueError(f"gamma: expected a discount in [0, 1], got {gamma}")
-    return float(gamma)
-
-
-def _terminal(terminal_mask: NDArray | None, s_count: int) -> NDArray[np.bool_]:
-    if terminal_mask is None:
-        return np.zeros(s_count, dtype=bool)
-    return _check_vector("terminal_mask", terminal_mask, s_count, dtype=bool)
 
 
 # --------------------------------------------------------------------------- kernels
@@ -140,16 +67,6 @@ def expected_next(transition: Transition, values: NDArray[np.float64]) -> NDArra
         out = transition @ values.reshape(s_count, -1)
         return np.asarray(out).reshape((s_count, transition.shape[0] // s_count, *values.shape[1:]))
     return np.tensordot(transition, values, axes=([2], [0]))
-
-
-def policy_transition(transition: Transition, policy: NDArray[np.float64]) -> Transition:
-    """``P_π (S, S)``: ``Σ_a π(a|s) P(s'|s,a)`` (sparse in, sparse out)."""
-    s_count, a_count = policy.shape
-    if sp.issparse(transition):
-        weights = sp.diags(policy.ravel())
-        agg = sp.kron(sp.eye(s_count), np.ones((1, a_count)), format="csr")
-        return sp.csr_matrix(agg @ weights @ transition)
-    return np.einsum("sa,sat->st", policy, transition)
 
 
 def q_values(
@@ -170,6 +87,68 @@ def advantages(q: NDArray[np.float64], values: NDArray[np.float64] | None = None
     """``A(s, a) = Q(s, a) − V(s)`` ``(S, A)``; with ``values=None``, ``V = max_a Q`` (so A* has max 0)."""
     v = q.max(axis=1) if values is None else np.asarray(values)
     return q - v[:, None]
+
+
+def solve_policy_systems(
+    transition: Transition,
+    policies: NDArray[np.float64],
+    rhs: NDArray[np.float64],
+    terminal_mask: NDArray[np.bool_],
+    gamma: float,
+) -> NDArray[np.float64]:
+    """Solve ``(I − γ P_π) X_π = b_π`` for every policy π, with ``X = 0`` on terminal states.
+
+    The one linear-solve core of ``rlhf``: policy evaluation (``b = R_π``), policy iteration,
+    successor features (``b = Σ_a π φ̄``) and successor representations (``b = I``) all call it.
+    A dense transition matrix with at most :data:`~rlhf.arrays.DENSE_LIMIT` non-terminal states gets
+    one batched dense solve; otherwise each policy gets a sparse LU solve.
+
+    Args:
+        transition: validated ``(S, A, S)`` dense or ``(S·A, S)`` CSR (:func:`rlhf.arrays.as_transition`).
+        policies: ``(P, S, A)``.
+        rhs: ``(P, S, ...)`` right-hand sides.
+        terminal_mask: ``(S,)``.
+        gamma: discount.
+
+    Returns:
+        ``(P, S, ...)``.
+
+    Raises:
+        NonTerminatingPolicyError: if a dense system is singular (γ = 1 and a policy that never ends).
+    """
+    n_pol = policies.shape[0]
+    keep = np.flatnonzero(~terminal_mask)
+    out = np.zeros(rhs.shape)
+    if keep.size == 0 or n_pol == 0:
+        return out
+    tail = rhs.shape[2:]
+    if not sp.issparse(transition) and keep.size <= DENSE_LIMIT:
+        p_pi = np.einsum("psa,sat->pst", policies, transition)[:, keep][:, :, keep]
+        a = np.eye(keep.size)[None] - gamma * p_pi
+        try:
+            x = np.linalg.solve(a, np.asarray(rhs[:, keep]).reshape(n_pol, keep.size, -1))
+        except np.linalg.LinAlgError as e:
+            raise NonTerminatingPolicyError(
+                f"singular system (I - gamma P_pi) at gamma = {gamma}: {e}; a policy never terminates"
+            ) from None
+        out[:, keep] = x.reshape((n_pol, keep.size, *tail))
+        return out
+    for i in range(n_pol):
+        m = sp.csr_matrix(policy_transition(transition, policies[i]))[keep][:, keep]
+        a_i = sp.identity(keep.size, format="csc") - gamma * m.tocsc()
+        sol = spla.splu(a_i).solve(np.asarray(rhs[i, keep], dtype=np.float64).reshape(keep.size, -1))
+        out[i, keep] = sol.reshape((keep.size, *tail))
+    return out
+
+
+def _policy_values(
+    p: Transition, r: NDArray[np.float64], pi: NDArray[np.float64], term: NDArray[np.bool_], gamma: float
+) -> NDArray[np.float64]:
+    """``V^π (S,)`` of one policy on validated arrays (``R_π = Σ_a π r``)."""
+    values: NDArray[np.float64] = solve_policy_systems(p, pi[None], (pi * r).sum(axis=1)[None], term, gamma)[
+        0
+    ]
+    return values
 
 
 # --------------------------------------------------------------------------- value iteration
@@ -208,127 +187,57 @@ class ValueIterationResult:
 def _max_over_actions(q: NDArray[np.float64]) -> NDArray[np.float64]:
     """``max_a q[s, a]`` ``(S,)``. Reducing the contiguous transpose is ~15× faster than
     ``q.max(axis=1)`` for few actions (numpy reduces short inner axes slowly)."""
-    return np.ascontiguousarray(q.T).max(axis=0)
+    out: NDArray[np.float64] = np.ascontiguousarray(q.T).max(axis=0)
+    return out
 
 
 def _greedy_actions(q: NDArray[np.float64]) -> NDArray[np.int64]:
     """``argmax_a q[s, a]`` ``(S,)``, first index on ties (as ``np.argmax(q, axis=1)``)."""
-    return np.ascontiguousarray(q.T).argmax(axis=0)
+    out: NDArray[np.int64] = np.ascontiguousarray(q.T).argmax(axis=0)
+    return out
 
 
-#: At γ = 1, sweeps after which value iteration looks for a proof of divergence (then every doubling).
-_FIRST_DIVERGENCE_CHECK = 64
-
-
-def _is_deterministic(p: Transition) -> bool:
-    """Every ``(s, a)`` has a single successor (probability 1)."""
-    if sp.issparse(p):
-        return bool(np.all(np.asarray(p.max(axis=1).todense()).ravel() == 1.0))
-    return bool(np.all(np.asarray(p).max(axis=2) == 1.0))
-
-
-def _closed_class_gains(p_pi: Transition, r_pi: NDArray[np.float64], term: NDArray[np.bool_]) -> float:
-    """The largest average reward per step of a closed communicating class of ``P_π`` without terminals.
-
-    Such a class is never left, so a positive gain there makes the undiscounted value +∞. Returns
-    ``-inf`` when every closed class is terminal.
-    """
-    graph = sp.csr_matrix(p_pi)
-    graph.eliminate_zeros()
-    n_comp, labels = csgraph.connected_components(graph, directed=True, connection="strong")
-    coo = graph.tocoo()
-    has_exit = np.zeros(n_comp, dtype=bool)
-    has_exit[labels[coo.row[labels[coo.row] != labels[coo.col]]]] = True
-    has_terminal = np.zeros(n_comp, dtype=bool)
-    has_terminal[labels[term]] = True
-    closed = np.flatnonzero(~has_exit & ~has_terminal)
-    best = -np.inf
-    sizes = np.bincount(labels, minlength=n_comp)
-    single = closed[sizes[closed] == 1]
-    if single.size:  # a state that only loops to itself
-        members = np.flatnonzero(np.isin(labels, single))
-        best = float(r_pi[members].max())
-    for c in closed[sizes[closed] > 1]:
-        members = np.flatnonzero(labels == c)
-        # Stationary distribution μ of the class: μ (P − I) = 0 with the last equation Σ μ = 1.
-        a = sp.lil_matrix(graph[members][:, members].T - sp.identity(members.size))
-        a[-1, :] = np.ones(members.size)
-        rhs = np.zeros(members.size)
-        rhs[-1] = 1.0
-        mu = spla.spsolve(a.tocsc(), rhs)
-        best = max(best, float(mu @ r_pi[members]))
-    return best
-
-
-def _trapped_states(p: Transition, term: NDArray[np.bool_], s_count: int) -> NDArray[np.bool_]:
-    """States from which no action sequence can reach a terminal state (with positive probability)."""
-    graph = sp.csr_matrix(p if sp.issparse(p) else np.reshape(p, (-1, s_count)))
-    graph = sp.csr_matrix(((graph.data > 0).astype(np.int8), graph.indices, graph.indptr), shape=graph.shape)
-    graph.eliminate_zeros()
-    a_count = graph.shape[0] // s_count
-    rows = np.repeat(np.arange(graph.shape[0]) // a_count, np.diff(graph.indptr))
-    state_graph = sp.csr_matrix(
-        (np.ones(rows.size, dtype=np.int8), (rows, graph.indices)), shape=(s_count, s_count)
-    )
-    rev = state_graph.T.tocsr()
-    return ~_backward_closure(rev, term.copy(), np.zeros(s_count, dtype=bool))
-
-
-def _proves_divergence(
-    p: Transition,
-    r: NDArray[np.float64],
-    term: NDArray[np.bool_],
-    q: NDArray[np.float64],
-    delta: NDArray[np.float64],
-    trapped: NDArray[np.bool_],
-) -> bool:
-    """γ = 1: whether the last sweep proves that V* = +∞ somewhere.
-
-    ``q`` are the last sweep's Q-values and ``delta = V_n − V_{n−1}``. Two sufficient conditions:
-
-    * the greedy policy of ``q`` has a closed class without terminals whose average reward per step is
-      positive: following it forever from there collects unbounded reward;
-    * on the ``trapped`` states (no terminal reachable under any actions) the Bellman operator commutes
-      with adding a constant, so ``min δ`` there never decreases: ``min δ > 0`` proves V* = +∞ there.
-
-    (``max δ < 0`` there would prove V* = −∞, but such states — e.g. a house walled in by houses,
-    which no episode visits — must not stop the sweeps that the other states' values need.)
-    """
-    s_count, a_count = q.shape
-    eps = 1e-9 * max(1.0, float(np.abs(r).max()))
-    if trapped.any():
-        d = delta[trapped]
-        if d.min() > eps:
-            return True
-    pi = np.zeros((s_count, a_count))
-    greedy = _greedy_actions(q)
-    pi[np.arange(s_count), greedy] = 1.0
-    r_pi = r[np.arange(s_count), greedy]
-    return _closed_class_gains(policy_transition(p, pi), r_pi, term) > eps
-
+#: Sweeps after which value iteration first tries to finish exactly (γ < 1) or to prove divergence
+#: (γ = 1), then every doubling.
+_FIRST_CHECK = FIRST_DIVERGENCE_CHECK
 
 #: Policy-iteration rounds after value iteration, and when tried early on a stable greedy policy.
 _PI_ROUNDS = 100
 _EARLY_PI_ROUNDS = 10
 
 
-def _policy_iteration_core(
-    p: Transition,
-    r: NDArray[np.float64],
-    term: NDArray[np.bool_],
+@dataclass(frozen=True)
+class PolicyIterationResult:
+    """Result of :func:`warm_policy_iteration`."""
+
+    q_values: NDArray[np.float64]
+    """``(S, A)``: Q of the final policy (Q* if ``converged``)."""
+    actions: NDArray[np.int64]
+    """``(S,)``: the final deterministic policy."""
+    converged: bool
+    """Whether no action improves on the policy any more (then ``q_values`` is Q* to round-off)."""
+    residual: float
+    """``max_s (max_a Q(s, a) − V^π(s))``."""
+
+
+def warm_policy_iteration(
+    transition: Transition,
+    reward_matrix: NDArray[np.float64],
+    terminal_mask: NDArray[np.bool_],
     gamma: float,
     actions: NDArray[np.int64],
     max_iter: int,
-) -> tuple[NDArray[np.float64], NDArray[np.int64], bool, float]:
-    """Policy iteration (γ < 1) on validated arrays from the deterministic policy ``actions (S,)``.
+) -> PolicyIterationResult:
+    """Policy iteration (γ < 1) from the deterministic policy ``actions (S,)``, on validated arrays.
 
+    No argument checks (see :func:`policy_iteration` for the checked entry point): this is the fast path
+    of a learner that re-plans at every optimisation step, warm-started from the last step's policy.
     One exact linear solve per round; an action is replaced only where another improves on it by more
-    than ``1e-12 · max|Q|``, so ties never make it cycle. Returns ``(Q, actions, converged, residual)``
-    with ``residual = max_s (max_a Q(s, a) − V^π(s))``; converged ⇒ ``Q`` is Q* to machine precision.
+    than ``1e-12 · max|Q|``, so ties never make it cycle.
     """
-    s_count, a_count = r.shape
-    r = np.array(r, dtype=np.float64)
-    r[term] = 0.0
+    s_count, a_count = reward_matrix.shape
+    r = np.array(reward_matrix, dtype=np.float64)
+    r[terminal_mask] = 0.0
     states = np.arange(s_count)
     acts = np.array(actions, dtype=np.int64)
     pi = np.zeros((s_count, a_count))
@@ -337,17 +246,17 @@ def _policy_iteration_core(
     for _ in range(max_iter):
         pi[:] = 0.0
         pi[states, acts] = 1.0
-        v = _solve_policy_values(p, r, pi, term, gamma)
-        q = r + gamma * expected_next(p, v)
-        q[term] = 0.0
+        v = _policy_values(transition, r, pi, terminal_mask, gamma)
+        q = r + gamma * expected_next(transition, v)
+        q[terminal_mask] = 0.0
         best = _greedy_actions(q)
         gain = q[states, best] - q[states, acts]
         residual = float(gain.max())
         improve = gain > 1e-12 * max(1.0, float(np.max(np.abs(q))))
         if not improve.any():
-            return q, acts, True, residual
+            return PolicyIterationResult(q, acts, True, residual)
         acts = np.where(improve, best, acts)
-    return q, acts, False, residual
+    return PolicyIterationResult(q, acts, False, residual)
 
 
 def policy_iteration(
@@ -379,12 +288,12 @@ def policy_iteration(
         ValueError: for γ = 1 (use :func:`value_iteration`), bad shapes, or no convergence in
             ``max_iter`` rounds.
     """
-    gamma = _check_gamma(gamma)
+    gamma = check_gamma(gamma)
     if gamma >= 1.0:
         raise ValueError("policy_iteration: needs gamma < 1; use rlhf.planning.value_iteration at gamma = 1")
-    p, s_count, a_count = _as_transition(transition_matrix)
-    r = _check_reward(reward_matrix, s_count, a_count)
-    term = _terminal(terminal_mask, s_count)
+    p, s_count, a_count = as_transition(transition_matrix)
+    r = check_reward(reward_matrix, s_count, a_count)
+    term = check_terminal_mask(terminal_mask, s_count)
     if init_actions is None:
         acts = _greedy_actions(r)
     else:
@@ -393,10 +302,97 @@ def policy_iteration(
             raise ValueError(
                 f"init_actions: expected ({s_count},) actions in [0, {a_count}), got shape {acts.shape}"
             )
-    q, acts, converged, _ = _policy_iteration_core(p, r, term, gamma, acts, max_iter)
-    if not converged:
+    res = warm_policy_iteration(p, r, term, gamma, acts, max_iter)
+    if not res.converged:
         raise ValueError(f"policy_iteration: no fixed point within max_iter = {max_iter} rounds")
-    return q, acts
+    return res.q_values, res.actions
+
+
+def optimal_q_values(
+    transition_matrix: Transition,
+    reward_matrix: NDArray[np.float64],
+    terminal_mask: NDArray[np.bool_] | None = None,
+    gamma: float = DEFAULT_GAMMA,
+) -> NDArray[np.float64]:
+    """Exact ``Q* (S, A)``: policy iteration for γ < 1, value iteration at γ = 1."""
+    if gamma < 1.0:
+        return policy_iteration(transition_matrix, reward_matrix, terminal_mask, gamma)[0]
+    return np.asarray(value_iteration(transition_matrix, reward_matrix, terminal_mask, gamma).q_values)
+
+
+class _EarlyExactFinish:
+    """γ < 1: once value iteration's greedy policy is the same at two checkpoints (64, 128, 256, …
+    sweeps), a few policy-iteration solves finish the job exactly (slow geometric convergence of
+    looping policies and learned rewards)."""
+
+    def __init__(self, p: Transition, r: NDArray[np.float64], term: NDArray[np.bool_], gamma: float) -> None:
+        self.p, self.r, self.term, self.gamma = p, r, term, gamma
+        self.check_at = _FIRST_CHECK
+        self.last_greedy: NDArray[np.int64] | None = None
+
+    def finish(self, n: int, q: NDArray[np.float64]) -> PolicyIterationResult | None:
+        if n != self.check_at:
+            return None
+        self.check_at *= 2
+        greedy = _greedy_actions(q)
+        done = None
+        if self.last_greedy is not None and np.array_equal(greedy, self.last_greedy):
+            res = warm_policy_iteration(self.p, self.r, self.term, self.gamma, greedy, _EARLY_PI_ROUNDS)
+            done = res if res.converged else None
+        self.last_greedy = greedy
+        return done
+
+
+@dataclass
+class _Sweeps:
+    """State of value iteration's sweeps."""
+
+    v: NDArray[np.float64]
+    q: NDArray[np.float64]
+    n: int = 0
+    residual: float = np.inf
+    converged: bool = False
+    diverged: bool = False
+    finished: bool = False
+
+
+def _sweep(
+    p: Transition,
+    r: NDArray[np.float64],
+    term: NDArray[np.bool_],
+    gamma: float,
+    tol: float,
+    max_iter: int,
+    exact: bool,
+) -> _Sweeps:
+    """Synchronous Bellman sweeps until ``tol``, the cap, a proof of divergence (γ = 1) or an exact
+    finish (γ < 1, ``exact``)."""
+    state = _Sweeps(np.zeros(term.shape[0]), r)
+    term_idx = np.flatnonzero(term)
+    undiscounted = gamma == 1.0
+    early = _EarlyExactFinish(p, r, term, gamma) if exact and not undiscounted else None
+    watch = DivergenceWatch(p, r, term) if undiscounted else None
+    for n in range(1, max_iter + 1):
+        q = r + gamma * expected_next(p, state.v)
+        q[term_idx] = 0.0
+        v_new = _max_over_actions(q)
+        delta = v_new - state.v
+        state.n, state.q, state.v, state.residual = n, q, v_new, float(np.max(np.abs(delta)))
+        if not np.isfinite(state.residual):
+            state.diverged = undiscounted
+            break
+        if state.residual < tol:
+            state.converged = True
+            break
+        done = early.finish(n, q) if early is not None else None
+        if done is not None:
+            state.v, state.q, state.residual = _max_over_actions(done.q_values), done.q_values, done.residual
+            state.converged = state.finished = True
+            break
+        if watch is not None and watch.diverged(n, state.v, q, delta):
+            state.diverged = True
+            break
+    return state
 
 
 def value_iteration(
@@ -431,83 +427,38 @@ def value_iteration(
     that pays for a loop between two coins). Value iteration would then sweep ``max_iter`` times;
     instead it stops as soon as this is proven — on deterministic MDPs when some ``V_n`` exceeds
     ``S · max(R, 0)`` (no state without a paying loop gets there: a walk is a simple path plus
-    cycles), and on any MDP by the checks of :func:`_proves_divergence` after 64, 128, 256, … sweeps —
+    cycles), and on any MDP by the checks of :class:`rlhf.chains.DivergenceWatch` after 64, 128, 256, … sweeps —
     and returns ``converged=False`` with ``diverged=True``.
     """
-    gamma = _check_gamma(gamma)
-    p, s_count, a_count = _as_transition(transition_matrix)
-    r = _check_reward(reward_matrix, s_count, a_count)
-    term = _terminal(terminal_mask, s_count)
+    gamma = check_gamma(gamma)
+    p, s_count, a_count = as_transition(transition_matrix)
+    r = check_reward(reward_matrix, s_count, a_count).copy()
+    term = check_terminal_mask(terminal_mask, s_count)
     if max_iter < 1:
         raise ValueError(f"max_iter: expected at least 1, got {max_iter}")
-    r = r.copy()
     r[term] = 0.0
-    v = np.zeros(s_count)
-    residual = np.inf
-    n = 0
-    converged = diverged = False
-    term_idx = np.flatnonzero(term)
-    undiscounted = gamma == 1.0
-    # γ = 1, deterministic: without a reachable paying loop every V_n(s) ≤ S · max(R, 0).
-    bound = s_count * max(float(r.max()), 0.0) if undiscounted and _is_deterministic(p) else np.inf
-    trapped: NDArray[np.bool_] | None = None
-    check_at = _FIRST_DIVERGENCE_CHECK
-    last_greedy: NDArray[np.int64] | None = None
-    finished = False
-    for n in range(1, max_iter + 1):
-        q = r + gamma * expected_next(p, v)
-        q[term_idx] = 0.0
-        v_new = _max_over_actions(q)
-        delta = v_new - v
-        residual = float(np.max(np.abs(delta)))
-        v = v_new
-        if not np.isfinite(residual):
-            diverged = undiscounted
-            break
-        if residual < tol:
-            converged = True
-            break
-        if exact and not undiscounted and n == check_at:
-            # Slow geometric convergence (looping policies, learned rewards): once the greedy policy
-            # has stopped changing, a few policy-iteration solves finish the job exactly.
-            check_at *= 2
-            greedy = _greedy_actions(q)
-            if last_greedy is not None and np.array_equal(greedy, last_greedy):
-                q_pi, _, ok, res_pi = _policy_iteration_core(p, r, term, gamma, greedy, _EARLY_PI_ROUNDS)
-                if ok:
-                    v, q, converged, residual, finished = _max_over_actions(q_pi), q_pi, True, res_pi, True
-                    break
-            last_greedy = greedy
-        if undiscounted:
-            if float(np.max(v)) > bound * (1.0 + 1e-12) + 1e-12:
-                diverged = True
-                break
-            if n == check_at:
-                check_at *= 2
-                if trapped is None:
-                    trapped = _trapped_states(p, term, s_count)
-                if _proves_divergence(p, r, term, q, delta, trapped):
-                    diverged = True
-                    break
-    if exact and gamma < 1.0 and np.isfinite(residual) and not finished:
-        q, _, converged, residual = _policy_iteration_core(p, r, term, gamma, _greedy_actions(q), _PI_ROUNDS)
-        v = _max_over_actions(q)
+    state = _sweep(p, r, term, gamma, tol, max_iter, exact)
+    v, converged, residual = state.v, state.converged, state.residual
+    if exact and gamma < 1.0 and np.isfinite(residual) and not state.finished:
+        res = warm_policy_iteration(p, r, term, gamma, _greedy_actions(state.q), _PI_ROUNDS)
+        v, converged, residual = _max_over_actions(res.q_values), res.converged, res.residual
     q = r + gamma * expected_next(p, v)
     q[term] = 0.0
     v = q.max(axis=1)
     q.flags.writeable = False
     v.flags.writeable = False
-    return ValueIterationResult(q, v, converged, n, residual, gamma, diverged)
+    return ValueIterationResult(q, v, converged, state.n, residual, gamma, state.diverged)
 
 
 # --------------------------------------------------------------------------- policies
 
 
-def max_entropy_optimal_policy(q: NDArray[np.float64], tol: float = 1e-6) -> NDArray[np.float64]:
-    """``(S, A)``: uniform over the actions within ``tol`` of ``max_a Q(s, a)`` (thesis §5).
+def greedy_policy(q: NDArray[np.float64], tol: float = GREEDY_TIE_TOL) -> NDArray[np.float64]:
+    """``(S, A)``: uniform over the actions within ``tol`` of ``max_a q(s, a)`` — what "greedy" means in ``rlhf``.
 
-    The reference uses exact float equality (REFERENCE pitfall 6); a small tolerance makes the policy
-    robust to round-off between equal-valued paths.
+    For Q* this is the thesis' maximum-entropy optimal policy (§5, :func:`max_entropy_optimal_policy`);
+    for a learned Â* it is greedy Â* (§7). The reference used exact float equality (REFERENCE
+    pitfall 6); a small tolerance makes the policy robust to round-off between equal-valued paths.
     """
     q = np.asarray(q, dtype=np.float64)
     if q.ndim != 2 or q.shape[1] == 0:
@@ -517,11 +468,18 @@ def max_entropy_optimal_policy(q: NDArray[np.float64], tol: float = 1e-6) -> NDA
     if not (np.isfinite(tol) and tol >= 0):
         raise ValueError(f"tol: expected a finite tolerance >= 0, got {tol}")
     best = q >= q.max(axis=1, keepdims=True) - tol
-    return best / best.sum(axis=1, keepdims=True)
+    out: NDArray[np.float64] = best / best.sum(axis=1, keepdims=True)
+    return out
 
 
-def greedy_policy(q: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``(S, A)``: deterministic argmax policy (first index on ties)."""
+def max_entropy_optimal_policy(q: NDArray[np.float64], tol: float = GREEDY_TIE_TOL) -> NDArray[np.float64]:
+    """``(S, A)``: the maximum-entropy optimal policy of ``q = Q*`` (thesis §5) = :func:`greedy_policy`."""
+    return greedy_policy(q, tol)
+
+
+def argmax_policy(q: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``(S, A)``: the deterministic one-hot ``argmax_a q(s, a)``, first index on ties (not "greedy":
+    ties are not shared)."""
     q = np.asarray(q)
     pi = np.zeros(q.shape)
     pi[np.arange(q.shape[0]), np.argmax(q, axis=1)] = 1.0
@@ -533,76 +491,20 @@ def uniform_random_policy(n_states: int, n_actions: int) -> NDArray[np.float64]:
     return np.full((n_states, n_actions), 1.0 / n_actions)
 
 
+def policy_array(policy: NDArray[np.float64] | PolicyTable) -> NDArray[np.float64]:
+    """The ``(S, A)`` action probabilities of a table or of a policy object with ``.probabilities``."""
+    if isinstance(policy, PolicyTable) and not isinstance(policy, np.ndarray):
+        return np.asarray(policy.probabilities, dtype=np.float64)
+    return np.asarray(policy, dtype=np.float64)
+
+
 # --------------------------------------------------------------------------- policy evaluation
-
-
-def _backward_closure(
-    rev: sp.csr_matrix, seeds: NDArray[np.bool_], blocked: NDArray[np.bool_]
-) -> NDArray[np.bool_]:
-    """States that can reach ``seeds`` along edges of the reversed graph ``rev``, avoiding ``blocked``."""
-    reached = seeds.copy()
-    frontier = np.flatnonzero(seeds)
-    while frontier.size:
-        nxt = np.unique(rev[frontier].indices)
-        nxt = nxt[~reached[nxt] & ~blocked[nxt]]
-        reached[nxt] = True
-        frontier = nxt
-    return reached
-
-
-def _improper_states(p_pi: Transition, term: NDArray[np.bool_]) -> NDArray[np.bool_]:
-    """States from which the chain ``P_π`` fails to reach a terminal state with probability 1.
-
-    Absorption is certain from ``s`` iff every state reachable from ``s`` can still reach a terminal.
-    """
-    graph = sp.csr_matrix(p_pi)
-    graph = sp.csr_matrix(((graph.data > 0).astype(np.int8), graph.indices, graph.indptr), shape=graph.shape)
-    graph.eliminate_zeros()
-    rev = graph.T.tocsr()
-    nothing = np.zeros_like(term)
-    stuck = ~_backward_closure(rev, term, nothing)  # no terminal reachable at all
-    improper = _backward_closure(rev, stuck, term)  # can reach a stuck state
-    improper[term] = False
-    return improper
-
-
-def _solve_policy_values(
-    p: Transition,
-    r: NDArray[np.float64],
-    pi: NDArray[np.float64],
-    term: NDArray[np.bool_],
-    gamma: float,
-    rhs: NDArray[np.float64] | None = None,
-) -> NDArray[np.float64]:
-    """Solve ``(I − γ P_π) X = b`` on the non-terminal states (X = 0 on terminals).
-
-    ``b`` is ``R_π (S,)`` by default, or ``rhs (S, ...)`` (e.g. successor features).
-    """
-    s_count = term.shape[0]
-    b = (pi * r).sum(axis=1) if rhs is None else rhs
-    keep = np.flatnonzero(~term)
-    p_pi = policy_transition(p, pi)
-    out = np.zeros((s_count, *b.shape[1:]))
-    if keep.size == 0:
-        return out
-    if sp.issparse(p_pi) or keep.size > _DENSE_LIMIT:
-        m = sp.csr_matrix(p_pi)[keep][:, keep]
-        a = sp.identity(keep.size, format="csc") - gamma * m.tocsc()
-        sol = spla.splu(a).solve(np.asarray(b[keep], dtype=np.float64).reshape(keep.size, -1))
-        out[keep] = sol.reshape((keep.size, *b.shape[1:]))
-    else:
-        m = np.asarray(p_pi)[np.ix_(keep, keep)]
-        a = np.eye(keep.size) - gamma * m
-        out[keep] = np.linalg.solve(a, np.asarray(b[keep]).reshape(keep.size, -1)).reshape(
-            (keep.size, *b.shape[1:])
-        )
-    return out
 
 
 def policy_evaluation(
     transition_matrix: Transition,
     reward_matrix: NDArray[np.float64],
-    policy: NDArray[np.float64],
+    policy: NDArray[np.float64] | PolicyTable,
     terminal_mask: NDArray[np.bool_] | None = None,
     gamma: float = DEFAULT_GAMMA,
     states: NDArray[np.bool_] | None = None,
@@ -612,7 +514,7 @@ def policy_evaluation(
     Args:
         transition_matrix: ``(S, A, S)`` dense or ``(S·A, S)`` sparse.
         reward_matrix: ``(S, A)``.
-        policy: ``(S, A)`` action probabilities.
+        policy: ``(S, A)`` action probabilities, or a policy object with ``.probabilities``.
         terminal_mask: ``(S,)`` absorbing states (value 0).
         gamma: discount in ``[0, 1]``.
         states: ``(S,)`` the states whose values must be finite at γ = 1 (default: all non-terminal).
@@ -621,16 +523,16 @@ def policy_evaluation(
         NonTerminatingPolicyError: at γ = 1, if the policy fails to terminate with probability 1 from
             one of ``states``. Other states without a finite value are returned as ``nan``.
     """
-    gamma = _check_gamma(gamma)
-    p, s_count, a_count = _as_transition(transition_matrix)
-    r = _check_reward(reward_matrix, s_count, a_count).copy()
-    pi = _check_policy(policy, s_count, a_count)
-    term = _terminal(terminal_mask, s_count)
+    gamma = check_gamma(gamma)
+    p, s_count, a_count = as_transition(transition_matrix)
+    r = check_reward(reward_matrix, s_count, a_count).copy()
+    pi = check_policy(policy_array(policy), s_count, a_count)
+    term = check_terminal_mask(terminal_mask, s_count)
     r[term] = 0.0
     if gamma < 1.0:
-        return _solve_policy_values(p, r, pi, term, gamma)
-    improper = _improper_states(policy_transition(p, pi), term)
-    asked = ~term if states is None else _check_vector("states", states, s_count, dtype=bool)
+        return _policy_values(p, r, pi, term, gamma)
+    improper = improper_states(policy_transition(p, pi), term)
+    asked = ~term if states is None else check_vector("states", states, s_count, dtype=bool)
     if (improper & asked).any():
         s = int(np.flatnonzero(improper & asked)[0])
         raise NonTerminatingPolicyError(
@@ -639,8 +541,7 @@ def policy_evaluation(
         )
     v = np.full(s_count, np.nan)
     proper = ~improper
-    sub_term = term | improper
-    vals = _solve_policy_values(p, r, pi, sub_term, 1.0)
+    vals = _policy_values(p, r, pi, term | improper, 1.0)
     v[proper] = vals[proper]
     return v
 
@@ -669,85 +570,3 @@ def scaled_return(policy_return: float, optimal_return: float, random_return: fl
             f"policy's {random_return}"
         )
     return (policy_return - random_return) / denom
-
-
-class PolicyEvaluator:
-    """Scores policies on one MDP under its **true** reward; caches J(π*) and J(uniform).
-
-    Args:
-        transition_matrix: ``(S, A, S)`` dense or ``(S·A, S)`` sparse.
-        reward_matrix: ``(S, A)`` true expected reward.
-        terminal_mask: ``(S,)``.
-        initial_state_dist: ``(S,)`` D0.
-        gamma: evaluation discount (default 0.999 as in the reference).
-        tie_tol: tolerance of the max-entropy optimal policy.
-
-    Raises:
-        ValueError: if V* under the true reward is infinite (γ = 1 and a loop that pays reward).
-        NonTerminatingPolicyError: at γ = 1, if π* or the uniform random policy never terminates from
-            a start state.
-    """
-
-    def __init__(
-        self,
-        transition_matrix: Transition,
-        reward_matrix: NDArray[np.float64],
-        terminal_mask: NDArray[np.bool_],
-        initial_state_dist: NDArray[np.float64],
-        gamma: float = DEFAULT_GAMMA,
-        tie_tol: float = 1e-6,
-    ) -> None:
-        self.transition, self.n_states, self.n_actions = _as_transition(transition_matrix)
-        self.reward_matrix = _check_reward(reward_matrix, self.n_states, self.n_actions)
-        self.terminal_mask = _terminal(terminal_mask, self.n_states)
-        self.initial_state_dist = _check_vector("initial_state_dist", initial_state_dist, self.n_states)
-        self.gamma = _check_gamma(gamma)
-        self.tie_tol = tie_tol
-        self.optimal = value_iteration(self.transition, self.reward_matrix, self.terminal_mask, gamma)
-        if self.optimal.diverged:
-            raise ValueError(
-                f"PolicyEvaluator: no optimal return under the true reward at gamma = {gamma} (V* is "
-                "infinite: a loop pays reward forever), so scaled returns are undefined; evaluate with "
-                "gamma < 1"
-            )
-        self.optimal_policy = max_entropy_optimal_policy(self.optimal.q_values, tie_tol)
-        self.optimal_return = self.average_return(self.optimal_policy)
-        self.random_return = self.average_return(uniform_random_policy(self.n_states, self.n_actions))
-
-    @classmethod
-    def from_mdp(cls, mdp: object, gamma: float = DEFAULT_GAMMA, tie_tol: float = 1e-6) -> PolicyEvaluator:
-        """From any object with ``transition_matrix`` (or ``transition_sparse``), ``reward_matrix``,
-        ``terminal_mask`` and ``initial_state_dist``."""
-        p = getattr(mdp, "transition_sparse", None)
-        if p is None:
-            p = mdp.transition_matrix  # type: ignore[attr-defined]
-        return cls(p, mdp.reward_matrix, mdp.terminal_mask, mdp.initial_state_dist, gamma, tie_tol)  # type: ignore[attr-defined]
-
-    def values(self, policy: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``V^π (S,)`` under the true reward (exact)."""
-        return policy_evaluation(
-            self.transition,
-            self.reward_matrix,
-            policy,
-            self.terminal_mask,
-            self.gamma,
-            states=self.initial_state_dist > 0,
-        )
-
-    def average_return(self, policy: NDArray[np.float64]) -> float:
-        """``J(π) = Σ_s D0(s) V^π(s)``."""
-        return expected_return(self.values(policy), self.initial_state_dist)
-
-    def scaled_return(self, policy: NDArray[np.float64]) -> float:
-        """Scaled return of ``policy`` (1 optimal, 0 uniform random)."""
-        return scaled_return(self.average_return(policy), self.optimal_return, self.random_return)
-
-    def policy_for_reward(self, reward_matrix: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Max-entropy optimal policy of a (learned) reward ``(S, A)`` on these dynamics (thesis §5).
-
-        At γ = 1 a learned reward with a paying loop has no finite optimum; the policy is then the
-        greedy one of value iteration's last sweep (usually the loop, whose evaluation under the true
-        reward raises :class:`NonTerminatingPolicyError`).
-        """
-        res = value_iteration(self.transition, reward_matrix, self.terminal_mask, self.gamma)
-        return max_entropy_optimal_policy(res.q_values, self.tie_tol)

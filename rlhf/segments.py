@@ -14,17 +14,11 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from rlhf.arrays import Transition, as_transition, check_terminal_mask, readonly
 from rlhf.io import check_int_range
-from rlhf.planning import Transition, _as_transition
 
 DEFAULT_SEGMENT_LENGTH = 3
 _INT64_MAX = int(np.iinfo(np.int64).max)
-
-
-def _readonly(a: NDArray) -> NDArray:
-    a = np.array(a, copy=True)
-    a.flags.writeable = False
-    return a
 
 
 @dataclass(frozen=True)
@@ -55,8 +49,8 @@ class Segments:
         # Range-checked in their own dtype before the int64 cast (a uint64 >= 2**63 would wrap).
         states = check_int_range(states, "Segments: states", 0, _INT64_MAX) if states.size else states
         actions = check_int_range(actions, "Segments: actions", 0, _INT64_MAX) if actions.size else actions
-        object.__setattr__(self, "states", _readonly(states.astype(np.int64)))
-        object.__setattr__(self, "actions", _readonly(actions.astype(np.int64)))
+        object.__setattr__(self, "states", readonly(states, np.int64))
+        object.__setattr__(self, "actions", readonly(actions, np.int64))
 
     def __len__(self) -> int:
         return int(self.states.shape[0])
@@ -102,7 +96,8 @@ class Segments:
     def feature_sums(self, feature_matrix: NDArray[np.float64]) -> NDArray[np.float64]:
         """``(N, K)``: Φ(σ) = Σ_t φ(s_t, a_t, s_{t+1}) (undiscounted, Eq. 2)."""
         fm = np.asarray(feature_matrix)
-        return fm[self.states[:, :-1], self.actions, self.states[:, 1:]].sum(axis=1)
+        out: NDArray[np.float64] = fm[self.states[:, :-1], self.actions, self.states[:, 1:]].sum(axis=1)
+        return out
 
     def returns(self, reward: NDArray[np.float64]) -> NDArray[np.float64]:
         """``(N,)``: Σ_t g(s_t, a_t) for an ``(S, A)`` table ``g`` (a reward or an advantage).
@@ -113,12 +108,14 @@ class Segments:
         """
         g = np.asarray(reward)
         vals = g[self.states[:, :-1], self.actions]
-        return vals.sum(axis=1)
+        out: NDArray[np.float64] = vals.sum(axis=1)
+        return out
 
     def transition_returns(self, reward: NDArray[np.float64]) -> NDArray[np.float64]:
         """``(N,)``: Σ_t r(s_t, a_t, s_{t+1}) for an ``(S, A, S)`` reward tensor (realised transitions)."""
         r = np.asarray(reward)
-        return r[self.states[:, :-1], self.actions, self.states[:, 1:]].sum(axis=1)
+        out: NDArray[np.float64] = r[self.states[:, :-1], self.actions, self.states[:, 1:]].sum(axis=1)
+        return out
 
 
 class _NextStateSampler:
@@ -148,14 +145,42 @@ class _NextStateSampler:
         start = self.indptr[rows]
         count = self.indptr[rows + 1] - start
         if self.width == 1:
-            return self.indices[start]
+            first: NDArray[np.int64] = self.indices[start]
+            return first
         k = np.arange(self.width)
         inside = k[None, :] < count[:, None]
         pos = np.where(inside, start[:, None] + k[None, :], 0)
         cum = np.cumsum(np.where(inside, self.data[pos], 0.0), axis=1)
         target = u[:, None] * cum[:, -1:]
         pick = np.minimum(((cum <= target) & inside).sum(axis=1), count - 1)
-        return self.indices[start + pick]
+        picked: NDArray[np.int64] = self.indices[start + pick]
+        return picked
+
+
+def _check_start_states(start_states: NDArray[np.int64], n: int, s_count: int) -> NDArray[np.int64]:
+    fixed = np.asarray(start_states)
+    if fixed.shape != (n,):
+        raise ValueError(f"start_states: expected shape ({n},), got {fixed.shape}")
+    if n and not np.issubdtype(fixed.dtype, np.integer):
+        raise ValueError(f"start_states: expected integer state indices, got dtype {fixed.dtype}")
+    fixed = fixed.astype(np.int64)
+    if n and (fixed.min() < 0 or fixed.max() >= s_count):
+        bad = fixed[(fixed < 0) | (fixed >= s_count)][0]
+        raise ValueError(f"start_states: state {bad} is outside 0..{s_count - 1}")
+    return fixed
+
+
+def _start_support(start_dist: NDArray[np.float64] | None, s_count: int) -> NDArray[np.int64]:
+    """The states with positive start probability (all states for ``None``)."""
+    if start_dist is None:
+        return np.arange(s_count)
+    d0 = np.asarray(start_dist, dtype=np.float64)
+    if d0.shape != (s_count,):
+        raise ValueError(f"start_dist: expected shape ({s_count},), got {d0.shape}")
+    support = np.flatnonzero(d0 > 0)
+    if support.size == 0:
+        raise ValueError("start_dist: no state has positive probability")
+    return support
 
 
 def sample_segments(
@@ -185,60 +210,42 @@ def sample_segments(
             (REFERENCE A6's option; a segment that *enters* a terminal at its last step is kept).
         max_tries: cap on resampling rounds.
     """
-    p, s_count, a_count = _as_transition(transition_matrix)
+    p, s_count, a_count = as_transition(transition_matrix)
     if n < 0 or length < 1:
         raise ValueError(f"sample_segments: expected n >= 0 and length >= 1, got n={n}, length={length}")
     if max_tries < 1:
         raise ValueError(f"sample_segments: max_tries must be at least 1, got {max_tries}")
-    term = None
-    if terminal_mask is not None:
-        term = np.asarray(terminal_mask, dtype=bool)
-        if term.shape != (s_count,):
-            raise ValueError(f"terminal_mask: expected shape ({s_count},), got {term.shape}")
-    if exclude_absorbing and term is None:
+    if exclude_absorbing and terminal_mask is None:
         raise ValueError("sample_segments: exclude_absorbing needs terminal_mask")
+    term = check_terminal_mask(terminal_mask, s_count)
     if start_states is not None:
-        starts_fixed = np.asarray(start_states)
-        if starts_fixed.shape != (n,):
-            raise ValueError(f"start_states: expected shape ({n},), got {starts_fixed.shape}")
-        if n and not np.issubdtype(starts_fixed.dtype, np.integer):
-            raise ValueError(f"start_states: expected integer state indices, got dtype {starts_fixed.dtype}")
-        starts_fixed = starts_fixed.astype(np.int64)
-        if n and (starts_fixed.min() < 0 or starts_fixed.max() >= s_count):
-            bad = starts_fixed[(starts_fixed < 0) | (starts_fixed >= s_count)][0]
-            raise ValueError(f"start_states: state {bad} is outside 0..{s_count - 1}")
+        fixed = _check_start_states(start_states, n, s_count)
+
+        def draw_starts(todo: NDArray[np.int64]) -> NDArray[np.int64]:
+            return fixed[todo]
+
     else:
-        if start_dist is None:
-            support = np.arange(s_count)
-        else:
-            d0 = np.asarray(start_dist, dtype=np.float64)
-            if d0.shape != (s_count,):
-                raise ValueError(f"start_dist: expected shape ({s_count},), got {d0.shape}")
-            support = np.flatnonzero(d0 > 0)
-        if support.size == 0:
-            raise ValueError("start_dist: no state has positive probability")
+        support = _start_support(start_dist, s_count)
+
+        def draw_starts(todo: NDArray[np.int64]) -> NDArray[np.int64]:
+            return rng.choice(support, size=todo.size)
+
     step = _NextStateSampler(p, s_count, a_count)
     states = np.zeros((n, length + 1), dtype=np.int64)
     actions = np.zeros((n, length), dtype=np.int64)
     todo = np.arange(n)
     for _ in range(max_tries):
-        m = todo.size
-        if m == 0:
-            break
-        s = starts_fixed[todo] if start_states is not None else rng.choice(support, size=m)
-        states[todo, 0] = s
-        acts = rng.integers(0, a_count, size=(m, length))
-        actions[todo] = acts
-        for t in range(length):
-            s = step(s, acts[:, t], rng.random(m))
-            states[todo, t + 1] = s
-        if not exclude_absorbing:
-            todo = todo[:0]
-            break
-        assert term is not None
-        todo = todo[term[states[todo, :-1]].any(axis=1)]
         if todo.size == 0:
             break
+        s = draw_starts(todo)
+        states[todo, 0] = s
+        acts = rng.integers(0, a_count, size=(todo.size, length))
+        actions[todo] = acts
+        for t in range(length):
+            s = step(s, acts[:, t], rng.random(todo.size))
+            states[todo, t + 1] = s
+        # Without exclude_absorbing every segment is kept; else redraw those with absorbing transitions.
+        todo = todo[term[states[todo, :-1]].any(axis=1)] if exclude_absorbing else todo[:0]
     if todo.size:
         raise ValueError(
             f"sample_segments: could not avoid absorbing transitions in {max_tries} tries "

@@ -25,128 +25,54 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from rlhf.planning import (
-    _DENSE_LIMIT,
-    DEFAULT_GAMMA,
-    NonTerminatingPolicyError,
+from rlhf.arrays import (
     Transition,
-    _as_transition,
-    _check_gamma,
-    _improper_states,
-    _solve_policy_values,
-    _terminal,
+    as_transition,
+    check_features,
+    check_gamma,
+    check_policies,
+    check_terminal_mask,
+    compact_transition,
+    readonly,
+)
+from rlhf.chains import improper_states, policy_transition
+from rlhf.persistence import atomic_folder, read_arrays, read_config, write_folder
+from rlhf.planning import (
+    DEFAULT_GAMMA,
+    GREEDY_TIE_TOL,
+    NonTerminatingPolicyError,
     expected_next,
     max_entropy_optimal_policy,
-    policy_iteration,
-    policy_transition,
+    optimal_q_values,
+    solve_policy_systems,
 )
+
+__all__ = [
+    "REFERENCE_WEIGHT_VALUES",
+    "PolicySet",
+    "generate_policy_set",
+    "policy_value_operators",
+    "successor_features",
+]
 
 #: Per-feature weight values of the reference's policy generator (REFERENCE A4).
 REFERENCE_WEIGHT_VALUES: tuple[float, ...] = (50.0, -50.0, 1.0, -1.0, -2.0, 0.0, -10.0, 10.0, 5.0)
 
-POLICY_SET_FORMAT_VERSION = 1
+POLICY_SET_FORMAT_VERSION = 2
 
 
-def _readonly(a: NDArray) -> NDArray:
-    a = np.array(a, copy=True)
-    a.flags.writeable = False
-    return a
-
-
-def _check_features(expected_features: NDArray, s_count: int, a_count: int) -> NDArray[np.float64]:
-    phi = np.asarray(expected_features, dtype=np.float64)
-    if phi.ndim != 3 or phi.shape[:2] != (s_count, a_count):
-        raise ValueError(f"expected_features: expected shape ({s_count}, {a_count}, K), got {phi.shape}")
-    if not np.all(np.isfinite(phi)):
-        raise ValueError("expected_features: contains NaN or infinite values")
-    return phi
-
-
-def _check_policies(policy: NDArray, s_count: int, a_count: int) -> tuple[NDArray[np.float64], bool]:
-    """Return ``(P, S, A)`` policies and whether a single ``(S, A)`` policy was given."""
-    pi = np.asarray(policy, dtype=np.float64)
-    single = pi.ndim == 2
-    if single:
-        pi = pi[None]
-    if pi.ndim != 3 or pi.shape[1:] != (s_count, a_count):
-        raise ValueError(
-            f"policy: expected shape ({s_count}, {a_count}) or (P, {s_count}, {a_count}), got {np.shape(policy)}"
-        )
-    if (pi < 0).any() or not np.all(np.isfinite(pi)):
-        raise ValueError("policy: probabilities must be finite and non-negative")
-    sums = pi.sum(axis=2)
-    bad = np.argwhere(np.abs(sums - 1.0) > 1e-8)
-    if bad.size:
-        p_i, s = bad[0]
-        raise ValueError(
-            f"policy: probabilities of policy {p_i}, state {s} sum to {sums[p_i, s]:.6g}, expected 1"
-        )
-    return pi, single
-
-
-def _dense_policy_transitions(p: Transition, pi: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``(P, S, S)``: ``P_π`` for each policy of ``pi (P, S, A)``."""
-    if sp.issparse(p):
-        s_count, a_count = pi.shape[1:]
-        dense = sp.csr_matrix(p).toarray().reshape(s_count, a_count, s_count)
-    else:
-        dense = np.asarray(p)
-    return np.einsum("psa,sat->pst", pi, dense)
-
-
-def _check_proper(p: Transition, pi: NDArray[np.float64], term: NDArray[np.bool_]) -> None:
-    """At γ = 1 the solve is singular unless every policy terminates from every non-terminal state."""
+def check_proper(p: Transition, pi: NDArray[np.float64], term: NDArray[np.bool_]) -> None:
+    """At γ = 1 the solve is singular unless every policy of ``pi (P, S, A)`` terminates from every
+    non-terminal state; raise :class:`~rlhf.planning.NonTerminatingPolicyError` otherwise."""
     for i in range(pi.shape[0]):
-        improper = _improper_states(policy_transition(p, pi[i]), term)
+        improper = improper_states(policy_transition(p, pi[i]), term)
         if improper.any():
             raise NonTerminatingPolicyError(
                 f"policy {i} never terminates (with probability 1) from state {int(np.flatnonzero(improper)[0])} "
                 "at gamma = 1, so its successor features are infinite; use gamma < 1 (e.g. 0.999)"
             )
-
-
-def solve_policy_systems(
-    transition: Transition,
-    policies: NDArray[np.float64],
-    rhs: NDArray[np.float64],
-    terminal_mask: NDArray[np.bool_],
-    gamma: float,
-) -> NDArray[np.float64]:
-    """Solve ``(I − γ P_π) X_π = b_π`` for every policy, with ``X = 0`` on terminal states.
-
-    Args:
-        transition: validated ``(S, A, S)`` dense or ``(S·A, S)`` CSR transition matrix.
-        policies: ``(P, S, A)``.
-        rhs: ``(P, S, K)`` right-hand sides.
-        terminal_mask: ``(S,)``.
-        gamma: discount.
-
-    Returns:
-        ``(P, S, K)``.
-    """
-    n_pol = policies.shape[0]
-    keep = np.flatnonzero(~terminal_mask)
-    out = np.zeros(rhs.shape)
-    if keep.size == 0 or n_pol == 0:
-        return out
-    if keep.size <= _DENSE_LIMIT:
-        p_pi = _dense_policy_transitions(transition, policies)[:, keep][:, :, keep]
-        a = np.eye(keep.size)[None] - gamma * p_pi
-        try:
-            out[:, keep] = np.linalg.solve(a, rhs[:, keep])
-        except np.linalg.LinAlgError as e:
-            raise NonTerminatingPolicyError(
-                f"successor features: singular system (I - gamma P_pi) at gamma = {gamma}: {e}"
-            ) from None
-        return out
-    for i in range(n_pol):
-        out[i] = _solve_policy_values(
-            transition, np.zeros(policies.shape[1:]), policies[i], terminal_mask, gamma, rhs=rhs[i]
-        )
-    return out
 
 
 def successor_features(
@@ -175,16 +101,16 @@ def successor_features(
     Raises:
         NonTerminatingPolicyError: at γ = 1, for a policy that does not terminate.
     """
-    gamma = _check_gamma(gamma)
-    p, s_count, a_count = _as_transition(transition)
-    phi = _check_features(expected_features, s_count, a_count).copy()
-    pi, single = _check_policies(policy, s_count, a_count)
-    term = _terminal(terminal_mask, s_count)
+    gamma = check_gamma(gamma)
+    p, s_count, a_count = as_transition(transition)
+    phi = check_features(expected_features, s_count, a_count).copy()
+    pi, single = check_policies(policy, s_count, a_count)
+    term = check_terminal_mask(terminal_mask, s_count)
     phi[term] = 0.0
     if gamma == 1.0:
-        _check_proper(p, pi, term)
+        check_proper(p, pi, term)
     rhs = np.einsum("psa,sak->psk", pi, phi)
-    psi_v = solve_policy_systems(p, pi, rhs, term, gamma)
+    psi_v = solve_policy_systems(compact_transition(p, s_count, a_count), pi, rhs, term, gamma)
     psi_q = phi[None] + gamma * np.stack([expected_next(p, v) for v in psi_v])
     psi_q[:, term] = 0.0
     if single:
@@ -210,32 +136,15 @@ def policy_value_operators(
         terminal_mask: ``(S,)``.
         gamma: discount in ``[0, 1]``.
     """
-    gamma = _check_gamma(gamma)
-    p, s_count, a_count = _as_transition(transition)
-    pi, _ = _check_policies(policies, s_count, a_count)
-    term = _terminal(terminal_mask, s_count)
+    gamma = check_gamma(gamma)
+    p, s_count, a_count = as_transition(transition)
+    pi, _ = check_policies(policies, s_count, a_count)
+    term = check_terminal_mask(terminal_mask, s_count)
     if gamma == 1.0:
-        _check_proper(p, pi, term)
+        check_proper(p, pi, term)
     eye = np.broadcast_to(np.eye(s_count), (pi.shape[0], s_count, s_count)).copy()
     eye[:, term] = 0.0
-    return solve_policy_systems(p, pi, eye, term, gamma)
-
-
-# --------------------------------------------------------------------------- exact planning helper
-
-
-def optimal_q_values(
-    transition: Transition,
-    reward_matrix: NDArray[np.float64],
-    terminal_mask: NDArray[np.bool_] | None = None,
-    gamma: float = DEFAULT_GAMMA,
-) -> NDArray[np.float64]:
-    """Exact ``Q* (S, A)`` (policy iteration for γ < 1, value iteration at γ = 1)."""
-    if gamma < 1.0:
-        return policy_iteration(transition, reward_matrix, terminal_mask, gamma)[0]
-    from rlhf.planning import value_iteration
-
-    return np.asarray(value_iteration(transition, reward_matrix, terminal_mask, gamma).q_values)
+    return solve_policy_systems(compact_transition(p, s_count, a_count), pi, eye, term, gamma)
 
 
 # --------------------------------------------------------------------------- the policy set Π
@@ -260,15 +169,15 @@ class PolicySet:
         pi = np.asarray(self.policies, dtype=np.float64)
         if pi.ndim != 3:
             raise ValueError(f"PolicySet: policies must have shape (P, S, A), got {pi.shape}")
-        _check_policies(pi, pi.shape[1], pi.shape[2])
+        check_policies(pi, pi.shape[1], pi.shape[2])
         w = np.asarray(self.weights, dtype=np.float64)
         if w.size == 0:
             w = np.full((pi.shape[0], 0), np.nan)
         if w.ndim != 2 or w.shape[0] != pi.shape[0]:
             raise ValueError(f"PolicySet: weights must have shape ({pi.shape[0]}, K), got {w.shape}")
-        object.__setattr__(self, "policies", _readonly(pi))
-        object.__setattr__(self, "weights", _readonly(w))
-        object.__setattr__(self, "gamma", _check_gamma(self.gamma))
+        object.__setattr__(self, "policies", readonly(pi))
+        object.__setattr__(self, "weights", readonly(w))
+        object.__setattr__(self, "gamma", check_gamma(self.gamma))
 
     def __len__(self) -> int:
         return int(self.policies.shape[0])
@@ -314,30 +223,41 @@ class PolicySet:
         )
 
     def save(self, path: str | Path) -> None:
-        """Write ``.npz`` (atomically; no pickles)."""
-        from rlhf.io import write_npz
+        """Write the folder ``path`` (``config.json`` + ``arrays.npz``; see :mod:`rlhf.persistence`)."""
+        with atomic_folder(path) as folder:
+            self.write(folder)
 
-        write_npz(
-            path,
-            format_version=np.int64(POLICY_SET_FORMAT_VERSION),
-            policies=self.policies,
-            weights=self.weights,
-            gamma=np.float64(self.gamma),
-        )
+    def write(self, folder: Path) -> None:
+        """Write into an existing empty ``folder`` (how a learner saves its Π inside its own folder)."""
+        config = {
+            "class": type(self).__name__,
+            "format_version": POLICY_SET_FORMAT_VERSION,
+            "n_policies": len(self),
+            "n_states": self.n_states,
+            "n_actions": self.n_actions,
+            "gamma": self.gamma,
+        }
+        write_folder(folder, config, {"policies": self.policies, "weights": self.weights})
 
     @classmethod
     def load(cls, path: str | Path) -> PolicySet:
-        """Read a file written by :meth:`save`."""
+        """Read a folder written by :meth:`save`.
+
+        Raises:
+            ValueError: a missing, corrupt or inconsistent file (one line naming it).
+        """
+        config = read_config(path, cls.__name__, POLICY_SET_FORMAT_VERSION)
+        arrays = read_arrays(path, ("policies", "weights"))
+        shape = (config.get("n_policies"), config.get("n_states"), config.get("n_actions"))
+        if arrays["policies"].shape != shape:
+            raise ValueError(f"{path}: policies of shape {arrays['policies'].shape}, the config says {shape}")
+        gamma = config.get("gamma")
+        if not isinstance(gamma, (int, float)) or isinstance(gamma, bool):
+            raise ValueError(f"{path}: config gamma {gamma!r} is not a number")
         try:
-            with np.load(path, allow_pickle=False) as data:
-                version = int(data["format_version"])
-                if version != POLICY_SET_FORMAT_VERSION:
-                    raise ValueError(
-                        f"{path}: policy-set format_version {version}, expected {POLICY_SET_FORMAT_VERSION}"
-                    )
-                return cls(np.array(data["policies"]), np.array(data["weights"]), float(data["gamma"]))
-        except KeyError as e:
-            raise ValueError(f"{path}: not a policy-set file (missing {e})") from None
+            return cls(arrays["policies"], arrays["weights"], float(gamma))
+        except ValueError as e:
+            raise ValueError(f"{path}: {e}") from None
 
 
 def generate_policy_set(
@@ -350,7 +270,7 @@ def generate_policy_set(
     gamma: float = DEFAULT_GAMMA,
     weight_values: Sequence[float] = REFERENCE_WEIGHT_VALUES,
     max_duplicates: int = 100,
-    tie_tol: float = 1e-6,
+    tie_tol: float = GREEDY_TIE_TOL,
 ) -> PolicySet:
     """Random policy set Π as in the reference (REFERENCE A4), without the true reward's optimal policy.
 
@@ -375,10 +295,10 @@ def generate_policy_set(
     Returns:
         A :class:`PolicySet` (its ``weights`` are the drawn weight vectors).
     """
-    gamma = _check_gamma(gamma)
-    p, s_count, a_count = _as_transition(transition)
-    phi = _check_features(expected_features, s_count, a_count).copy()
-    term = _terminal(terminal_mask, s_count)
+    gamma = check_gamma(gamma)
+    p, s_count, a_count = as_transition(transition)
+    phi = check_features(expected_features, s_count, a_count).copy()
+    term = check_terminal_mask(terminal_mask, s_count)
     phi[term] = 0.0
     k = phi.shape[2]
     values = np.asarray(weight_values, dtype=np.float64)

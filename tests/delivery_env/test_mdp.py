@@ -8,9 +8,9 @@ import pytest
 
 from delivery_env.board import DELIVERY_REWARD_WEIGHTS, ENTER_FEATURES, Board, Tile, delivery_task
 from delivery_env.mdp import DeliveryMDP, compile_board
+from rlhf.evaluation import PolicyEvaluator
 from rlhf.planning import (
     NonTerminatingPolicyError,
-    PolicyEvaluator,
     max_entropy_optimal_policy,
     policy_evaluation,
     uniform_random_policy,

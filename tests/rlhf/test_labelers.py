@@ -1,5 +1,5 @@
-"""Segment statistics (Eqs. 2–5) and the synthetic labelers, on tiny MDPs built from plain arrays and on
-the delivery task."""
+"""Segment statistics (Eqs. 2–5) and the synthetic labelers, on tiny MDPs built from plain arrays (the
+shared ``mdps`` fixture)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,6 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 from scipy.special import expit
 
-from delivery_env import compile_board, delivery_task
 from rlhf.labelers import (
     PartialReturnLabeler,
     RegretLabeler,
@@ -24,57 +23,15 @@ from rlhf.labelers import (
     regret_deterministic,
     transition_rewards,
 )
-from rlhf.planning import greedy_policy, value_iteration
+from rlhf.planning import argmax_policy, value_iteration
 from rlhf.segments import Segments, sample_pairs, sample_segments
 from rlhf.types import RewardMDP
 
 
-@dataclass(frozen=True)
-class TinyMDP:
-    """A hand-made tabular MDP (plain arrays, no domain package)."""
-
-    transition_matrix: NDArray[np.float64]
-    feature_matrix: NDArray[np.float64]
-    terminal_mask: NDArray[np.bool_]
-    initial_state_dist: NDArray[np.float64]
-    reward_weights: NDArray[np.float64]
-
-
-def random_mdp(
-    seed: int, n_states: int = 6, n_actions: int = 3, n_features: int = 3, deterministic: bool = True
-) -> TinyMDP:
-    """States 0..S-2 non-terminal, S-1 terminal. Action 0 walks the chain s -> s+1 so every state can
-    terminate; other actions go anywhere. Non-terminal transitions cost ≥ 1 (feature 0 = step cost), so V*
-    is finite at γ = 1; entering the terminal pays a random bonus (feature 1)."""
-    rng = np.random.default_rng(seed)
-    s, a, k = n_states, n_actions, n_features
-    p = np.zeros((s, a, s))
-    for i in range(s - 1):
-        p[i, 0, i + 1] = 1.0
-        for j in range(1, a):
-            if deterministic:
-                p[i, j, rng.integers(s)] = 1.0
-            else:
-                p[i, j] = rng.dirichlet(np.ones(s) * 0.5)
-    p[s - 1, :, s - 1] = 1.0
-    phi = np.zeros((s, a, s, k))
-    phi[..., 0] = 1.0  # gas
-    phi[:, :, s - 1, 1] = 1.0  # entering the terminal
-    if k > 2:
-        phi[..., 2:] = rng.integers(0, 3, (s, a, s, k - 2))
-    phi[s - 1] = 0.0  # absorbing: zero features
-    phi *= (p > 0)[..., None]
-    w = np.concatenate([[-1.0, float(rng.integers(-5, 20))], -rng.integers(0, 3, k - 2).astype(float)])
-    term = np.zeros(s, dtype=bool)
-    term[s - 1] = True
-    d0 = (~term).astype(float) / (~term).sum()
-    return TinyMDP(p, phi, term, d0, w)
-
-
-def optimal_segments(mdp: TinyMDP, gamma: float, n: int, length: int, rng: np.random.Generator) -> Segments:
+def optimal_segments(mdp, gamma: float, n: int, length: int, rng: np.random.Generator) -> Segments:
     reward = (mdp.transition_matrix * transition_rewards(mdp.feature_matrix, mdp.reward_weights)).sum(2)
     vi = value_iteration(mdp.transition_matrix, reward, mdp.terminal_mask, gamma)
-    best = greedy_policy(vi.q_values).argmax(axis=1)
+    best = argmax_policy(vi.q_values).argmax(axis=1)
     states = np.zeros((n, length + 1), dtype=np.int64)
     states[:, 0] = rng.integers(0, mdp.terminal_mask.size - 1, n)
     actions = np.zeros((n, length), dtype=np.int64)
@@ -84,8 +41,8 @@ def optimal_segments(mdp: TinyMDP, gamma: float, n: int, length: int, rng: np.ra
     return Segments(states, actions)
 
 
-def test_tiny_mdp_satisfies_protocol() -> None:
-    assert isinstance(random_mdp(0), RewardMDP)
+def test_tiny_mdp_satisfies_protocol(mdps) -> None:
+    assert isinstance(mdps.chain_mdp(0), RewardMDP)
 
 
 @settings(max_examples=40, deadline=None)
@@ -95,8 +52,8 @@ def test_tiny_mdp_satisfies_protocol() -> None:
     n_states=st.integers(2, 8),
     n_actions=st.integers(1, 4),
 )
-def test_regret_forms_agree_at_gamma_one(seed: int, length: int, n_states: int, n_actions: int) -> None:
-    mdp = random_mdp(seed, n_states, n_actions)
+def test_regret_forms_agree_at_gamma_one(mdps, seed: int, length: int, n_states: int, n_actions: int) -> None:
+    mdp = mdps.chain_mdp(seed, n_states, n_actions)
     stats = SegmentStatistics.from_mdp(mdp, gamma=1.0)
     assert stats.converged
     rng = np.random.default_rng(seed)
@@ -110,8 +67,10 @@ def test_regret_forms_agree_at_gamma_one(seed: int, length: int, n_states: int, 
 
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 10_000), gamma=st.floats(0.5, 0.999), length=st.integers(1, 4))
-def test_regret_forms_differ_by_discounted_values_below_one(seed: int, gamma: float, length: int) -> None:
-    mdp = random_mdp(seed, 7, 3)
+def test_regret_forms_differ_by_discounted_values_below_one(
+    mdps, seed: int, gamma: float, length: int
+) -> None:
+    mdp = mdps.chain_mdp(seed, 7, 3)
     stats = SegmentStatistics.from_mdp(mdp, gamma=gamma)
     segs = sample_segments(mdp.transition_matrix, 40, np.random.default_rng(seed), length=length)
     diff = stats.regret(segs) - stats.regret_deterministic(segs)
@@ -123,25 +82,23 @@ def test_regret_forms_differ_by_discounted_values_below_one(seed: int, gamma: fl
     )
 
 
-def test_delivery_statistics_known_values() -> None:
-    mdp = compile_board(delivery_task())
+def test_grid_statistics_known_values(mdps) -> None:
+    """On the shared 4 × 5 grid (γ = 1): V* by hand, partial return and both regret forms of known
+    segments, and partial return from the (S, A, S) tensor equal to the summed features times w."""
+    mdp = mdps.grid_mdp()
     stats = SegmentStatistics.from_mdp(mdp, gamma=1.0)
-    w = mdp.shape[1]
-    # V*(0, 0) = 34 and V*(7, 9) = 50 (REFERENCE A1's table).
-    assert stats.values[0] == 34 and stats.values[7 * w + 9] == 50
-    # (8, 8) mud, right -> goal (8, 9): +50, then absorbing (zero reward, zero advantage).
-    s = 8 * w + 8
-    g = 8 * w + 9
-    seg = Segments(np.array([[s, g, g, g]]), np.array([[3, 0, 1]]))
-    assert stats.partial_return(seg)[0] == 50
+    # V*(0, 0) = 5: four moves (−1 each, one of them onto a coin, +1) and the goal (+10).
+    assert stats.values[0] == 5 and stats.values[14] == 10
+    # (2, 4) down -> goal (3, 4): +10, then absorbing (zero reward, zero advantage).
+    seg = Segments(np.array([[14, 19, 19, 19]]), np.array([[1, 0, 1]]))
+    assert stats.partial_return(seg)[0] == 10
     assert stats.regret(seg)[0] == 0 and stats.regret_deterministic(seg)[0] == 0
-    # (0, 0) up bumps (−1 gas) then right twice onto (0, 2) road block: −1 −1 −2; V*(0,2) = 35.
+    # (0, 0) up bumps (−1) then right twice to (0, 2): −1 −1 −1; V*(0, 2) = 7.
     seg2 = Segments(np.array([[0, 0, 1, 2]]), np.array([[0, 3, 3]]))
-    assert stats.partial_return(seg2)[0] == -4
-    assert stats.regret(seg2)[0] == 34 - (-4 + 35)
-    # Partial return from the (S, A, S) tensor equals the summed features times w.
+    assert stats.partial_return(seg2)[0] == -3
+    assert stats.regret(seg2)[0] == 5 - (-3 + 7)
     segs = sample_segments(
-        mdp.transition_sparse, 200, np.random.default_rng(1), start_dist=mdp.initial_state_dist
+        mdp.transition_matrix, 200, np.random.default_rng(1), start_dist=mdp.initial_state_dist
     )
     np.testing.assert_array_equal(
         partial_return(segs, transition_rewards(mdp.feature_matrix, mdp.reward_weights)),
@@ -151,8 +108,8 @@ def test_delivery_statistics_known_values() -> None:
     np.testing.assert_array_equal(partial_return(segs, mdp.reward_matrix), stats.partial_return(segs))
 
 
-def test_statistics_validate_inputs() -> None:
-    mdp = random_mdp(0)
+def test_statistics_validate_inputs(mdps) -> None:
+    mdp = mdps.chain_mdp(0)
     segs = Segments(np.array([[0, 9]]), np.array([[0]]))
     with pytest.raises(ValueError, match="out of range"):
         partial_return(segs, transition_rewards(mdp.feature_matrix, mdp.reward_weights))
@@ -179,7 +136,7 @@ def test_statistics_validate_inputs() -> None:
     loop[0, 1] = np.eye(6)[0]  # action 1 in state 0 stays there ...
     phi = mdp.feature_matrix * (loop > 0)[..., None]
     phi[0, 1, 0] = [1.0, 0.0, 0.0]  # ... and collects the "gas" feature, here worth +1
-    paying = TinyMDP(loop, phi, mdp.terminal_mask, mdp.initial_state_dist, np.array([1.0, 0.0, 0.0]))
+    paying = mdps.TinyMDP(loop, phi, mdp.terminal_mask, mdp.initial_state_dist, np.array([1.0, 0.0, 0.0]))
     stats = SegmentStatistics.from_mdp(paying, gamma=1.0)
     assert stats.diverged and not stats.converged
     with pytest.raises(ValueError, match=r"V\* is infinite at gamma = 1\.0 \(a loop pays reward forever\)"):
@@ -192,8 +149,8 @@ def test_statistics_validate_inputs() -> None:
 
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 10_000), beta=st.floats(0.01, 5.0))
-def test_probabilities_are_complementary(seed: int, beta: float) -> None:
-    mdp = random_mdp(seed)
+def test_probabilities_are_complementary(mdps, seed: int, beta: float) -> None:
+    mdp = mdps.chain_mdp(seed)
     rng = np.random.default_rng(seed)
     first, second = sample_pairs(mdp.transition_matrix, 30, rng)
     for labeler in (
@@ -214,34 +171,29 @@ def test_noiseless_sign_rule_and_tie_tolerance() -> None:
     np.testing.assert_array_equal(noiseless_labels(a, b, tie_tol=0.0), [1.0, 0.0, 0.5, 0.0, 0.0])
 
 
-def test_labels_follow_the_right_statistic() -> None:
-    mdp = compile_board(delivery_task())
-    w = mdp.shape[1]
-    # First: bump at (0, 0) three times (−3, regret 3). Second: (8, 8) -> goal (+50, regret 0).
-    s, g = 8 * w + 8, 8 * w + 9
-    bump = Segments(np.array([[0, 0, 0, 0]]), np.array([[0, 0, 0]]))
-    goal = Segments(np.array([[s, g, g, g]]), np.array([[3, 0, 0]]))
-    # A slow but optimal walk far from the goal: regret 0, partial return −3.
-    walk = Segments(np.array([[1, 11, 21, 31]]), np.array([[1, 1, 1]]))
+WALK = Segments(np.array([[0, 1, 2, 7]]), np.array([[3, 3, 1]]))  # optimal on the grid: regret 0, return −3
+BUMP = Segments(np.array([[0, 0, 0, 0]]), np.array([[0, 0, 0]]))  # three bumps: return −3, regret 3
+GOAL = Segments(np.array([[14, 19, 19, 19]]), np.array([[1, 0, 0]]))  # into the goal: +10, regret 0
+
+
+def test_labels_follow_the_right_statistic(mdps) -> None:
+    mdp = mdps.grid_mdp()
     pr = PartialReturnLabeler.from_mdp(mdp)
     rg = RegretLabeler.from_mdp(mdp, gamma=1.0)
-    assert pr(bump, goal)[0] == 0.0 and rg(bump, goal)[0] == 0.0
-    assert pr(walk, goal)[0] == 0.0  # −3 < 50
-    assert rg(walk, goal)[0] == 0.5  # both optimal: regret 0 = 0
-    assert rg(walk, bump)[0] == 1.0 and pr(walk, bump)[0] == 0.5  # −3 = −3 in partial return
+    assert pr(BUMP, GOAL)[0] == 0.0 and rg(BUMP, GOAL)[0] == 0.0
+    assert pr(WALK, GOAL)[0] == 0.0  # −3 < 10
+    assert rg(WALK, GOAL)[0] == 0.5  # both optimal: regret 0 = 0
+    assert rg(WALK, BUMP)[0] == 1.0 and pr(WALK, BUMP)[0] == 0.5  # −3 = −3 in partial return
 
 
-def test_stochastic_label_frequency_matches_logistic() -> None:
+def test_stochastic_label_frequency_matches_logistic(mdps) -> None:
     """Pairs with a few distinct Δ values, 4000 draws each: each group's frequency of label 1 is
     within 4 standard errors of logistic(β Δ)."""
-    mdp = compile_board(delivery_task())
-    w = mdp.shape[1]
-    s, g = 8 * w + 8, 8 * w + 9
-    goal = Segments(np.array([[s, g, g, g]]), np.array([[3, 0, 0]]))  # regret 0
+    mdp = mdps.grid_mdp()
     options = [
-        Segments(np.array([[1, 11, 21, 31]]), np.array([[1, 1, 1]])),  # regret 0
-        Segments(np.array([[0, 0, 1, 2]]), np.array([[0, 3, 3]])),  # regret 3
-        Segments(np.array([[0, 0, 0, 0]]), np.array([[0, 0, 0]])),  # regret 3 (bumps)
+        WALK,  # regret 0
+        Segments(np.array([[0, 0, 1, 2]]), np.array([[0, 3, 3]])),  # regret 1
+        BUMP,  # regret 3
     ]
     rng = np.random.default_rng(12345)
     reps = 4000
@@ -249,7 +201,7 @@ def test_stochastic_label_frequency_matches_logistic() -> None:
     labeler = RegretLabeler.from_mdp(mdp, gamma=1.0, noise="stochastic", beta=beta, rng=rng)
     for seg in options:
         first = Segments.concatenate([seg] * reps)
-        second = Segments.concatenate([goal] * reps)
+        second = Segments.concatenate([GOAL] * reps)
         p = labeler.probabilities(first, second)
         assert np.all(p == p[0])
         labels = labeler(first, second)
@@ -271,8 +223,8 @@ def test_stochastic_label_frequency_matches_logistic() -> None:
         assert abs(pairs.labels[sel].mean() - p) < 4.5 * se + 1e-12, (d, pairs.labels[sel].mean(), p)
 
 
-def test_stochastic_labels_are_seeded() -> None:
-    mdp = random_mdp(3)
+def test_stochastic_labels_are_seeded(mdps) -> None:
+    mdp = mdps.chain_mdp(3)
     first, second = sample_pairs(mdp.transition_matrix, 100, np.random.default_rng(0))
     lab = PartialReturnLabeler.from_mdp(mdp, noise="stochastic", beta=2.0)
     np.testing.assert_array_equal(
@@ -293,8 +245,8 @@ def test_stochastic_labels_are_seeded() -> None:
         ({"rng": 3}, "rng must be a numpy.random.Generator"),
     ],
 )
-def test_constructors_validate(kwargs: dict, message: str) -> None:
-    mdp = random_mdp(1)
+def test_constructors_validate(mdps, kwargs: dict, message: str) -> None:
+    mdp = mdps.chain_mdp(1)
     with pytest.raises(ValueError, match=message):
         RegretLabeler.from_mdp(mdp, **kwargs)
     with pytest.raises(ValueError, match=message):
@@ -315,8 +267,8 @@ def test_constructors_validate_arrays() -> None:
 # ----------------------------------------------------------------------------- synthetic datasets
 
 
-def test_make_synthetic_dataset_delivery() -> None:
-    mdp = compile_board(delivery_task())
+def test_make_synthetic_dataset(mdps) -> None:
+    mdp = mdps.grid_mdp()
     d = make_synthetic_dataset(mdp, 500, np.random.default_rng(0), same_start=True, exclude_absorbing=True)
     assert len(d) == 500 and d.length == 3
     np.testing.assert_array_equal(d.first.start_states, d.second.start_states)
@@ -346,14 +298,14 @@ def test_make_synthetic_dataset_delivery() -> None:
         make_synthetic_dataset(mdp, 10, np.random.default_rng(0), label_model="pr")  # type: ignore[arg-type]
 
 
-def test_make_synthetic_dataset_stochastic_mdp() -> None:
-    mdp = compile_board(delivery_task(), slip=0.2)
+def test_make_synthetic_dataset_stochastic_mdp(mdps) -> None:
+    mdp = mdps.grid_mdp(slip=0.2)
     d = make_synthetic_dataset(mdp, 400, np.random.default_rng(2), label_model="partial_return")
     p = mdp.transition_matrix
     for seg in (d.first, d.second):
         assert (p[seg.states[:, :-1], seg.actions, seg.states[:, 1:]] > 0).all()
     # Slips really happen: some recorded next states are not the intended move's target.
-    det = compile_board(delivery_task())
+    det = mdps.grid_mdp()
     intended = det.transition_matrix[d.first.states[:, :-1], d.first.actions].argmax(axis=-1)
     assert (intended != d.first.states[:, 1:]).any()
     # Partial return counts the realised transitions.

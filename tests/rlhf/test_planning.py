@@ -8,18 +8,22 @@ import scipy.sparse as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from rlhf.evaluation import PolicyEvaluator
 from rlhf.planning import (
     NonTerminatingPolicyError,
-    PolicyEvaluator,
     advantages,
+    argmax_policy,
     expected_return,
     greedy_policy,
     max_entropy_optimal_policy,
+    optimal_q_values,
     policy_evaluation,
     q_values,
     scaled_return,
+    solve_policy_systems,
     uniform_random_policy,
     value_iteration,
+    warm_policy_iteration,
 )
 
 RIGHT, STAY = 0, 1
@@ -93,7 +97,11 @@ def test_policies() -> None:
     q = np.array([[1.0, 1.0, 0.0], [0.0, 2.0, 2.0 - 1e-9], [3.0, 2.0, 1.0]])
     np.testing.assert_allclose(max_entropy_optimal_policy(q), [[0.5, 0.5, 0], [0, 0.5, 0.5], [1, 0, 0]])
     np.testing.assert_allclose(max_entropy_optimal_policy(q, tol=0.0)[1], [0, 1, 0])
-    np.testing.assert_array_equal(greedy_policy(q), [[1, 0, 0], [0, 1, 0], [1, 0, 0]])
+    # "greedy" means uniform over near-ties, the same as the max-entropy optimal policy; the one-hot
+    # first-index argmax has its own name.
+    np.testing.assert_array_equal(greedy_policy(q), max_entropy_optimal_policy(q))
+    np.testing.assert_array_equal(greedy_policy(q, tol=0.0)[1], [0, 1, 0])
+    np.testing.assert_array_equal(argmax_policy(q), [[1, 0, 0], [0, 1, 0], [1, 0, 0]])
     np.testing.assert_array_equal(uniform_random_policy(2, 4), np.full((2, 4), 0.25))
     np.testing.assert_array_equal(advantages(q).max(axis=1), 0.0)
     with pytest.raises(ValueError, match=r"q: expected shape \(S, A\)"):
@@ -217,21 +225,6 @@ def test_bad_rewards_policies_and_arguments() -> None:
 # --------------------------------------------------------------------------- properties on random MDPs
 
 
-def random_mdp(seed: int, n_states: int, n_actions: int, dense_terminals: bool = False):
-    rng = np.random.default_rng(seed)
-    p = rng.dirichlet(np.full(n_states, 0.3), size=(n_states, n_actions))
-    # Sparsify some rows: deterministic moves.
-    det = rng.random((n_states, n_actions)) < 0.3
-    targets = rng.integers(n_states, size=(n_states, n_actions))
-    p[det] = np.eye(n_states)[targets[det]]
-    term = rng.random(n_states) < (0.5 if dense_terminals else 0.25)
-    term[0] = False
-    p[term] = np.eye(n_states)[np.flatnonzero(term)][:, None, :]
-    r = rng.normal(size=(n_states, n_actions)) * 3
-    pi = rng.dirichlet(np.ones(n_actions), size=n_states)
-    return p, r, term, pi
-
-
 def iterative_evaluation(p, r, term, pi, gamma, sweeps=4000):
     r = np.where(term[:, None], 0.0, r)
     v = np.zeros(p.shape[0])
@@ -246,9 +239,9 @@ mdp_args = st.tuples(st.integers(0, 2**32 - 1), st.integers(2, 7), st.integers(1
 
 @settings(max_examples=60, deadline=None)
 @given(mdp_args)
-def test_properties_optimality(args) -> None:
+def test_properties_optimality(mdps, args) -> None:
     seed, n_states, n_actions, gamma = args
-    p, r, term, pi = random_mdp(seed, n_states, n_actions)
+    p, r, term, pi = mdps.random_arrays(seed, n_states, n_actions)
     res = value_iteration(p, r, term, gamma=gamma)
     assert res.converged
     # max_a A* = 0 in every state.
@@ -259,7 +252,7 @@ def test_properties_optimality(args) -> None:
     # V* ≥ V^π for a random policy, and the greedy policy attains V*.
     v_pi = policy_evaluation(p, r, pi, term, gamma=gamma)
     assert np.all(res.values >= v_pi - 1e-9)
-    v_greedy = policy_evaluation(p, r, greedy_policy(res.q_values), term, gamma=gamma)
+    v_greedy = policy_evaluation(p, r, argmax_policy(res.q_values), term, gamma=gamma)
     np.testing.assert_allclose(v_greedy, res.values, atol=1e-8)
     # Sparse (S·A, S) input gives the same.
     res_sp = value_iteration(sp.csr_matrix(p.reshape(-1, n_states)), r, term, gamma=gamma)
@@ -268,9 +261,9 @@ def test_properties_optimality(args) -> None:
 
 @settings(max_examples=60, deadline=None)
 @given(mdp_args)
-def test_properties_exact_evaluation_equals_iterative(args) -> None:
+def test_properties_exact_evaluation_equals_iterative(mdps, args) -> None:
     seed, n_states, n_actions, gamma = args
-    p, r, term, pi = random_mdp(seed, n_states, n_actions)
+    p, r, term, pi = mdps.random_arrays(seed, n_states, n_actions)
     v = policy_evaluation(p, r, pi, term, gamma=gamma)
     np.testing.assert_allclose(v, iterative_evaluation(p, r, term, pi, gamma, sweeps=800), atol=1e-8)
     np.testing.assert_array_equal(v[term], 0.0)
@@ -280,10 +273,10 @@ def test_properties_exact_evaluation_equals_iterative(args) -> None:
 
 @settings(max_examples=40, deadline=None)
 @given(st.integers(0, 2**32 - 1), st.integers(2, 6), st.integers(1, 3))
-def test_properties_gamma_1_proper_policies(seed, n_states, n_actions) -> None:
+def test_properties_gamma_1_proper_policies(mdps, seed, n_states, n_actions) -> None:
     """At γ = 1 with termination possible from every (s, a), every policy is proper: values are finite,
     match a long iterative evaluation, and V* ≥ V^π."""
-    p, r, term, pi = random_mdp(seed, n_states, n_actions)
+    p, r, term, pi = mdps.random_arrays(seed, n_states, n_actions)
     term[-1] = True
     p[term] = np.eye(n_states)[np.flatnonzero(term)][:, None, :]
     leak = 0.3
@@ -297,11 +290,11 @@ def test_properties_gamma_1_proper_policies(seed, n_states, n_actions) -> None:
 
 @settings(max_examples=40, deadline=None)
 @given(st.integers(0, 2**32 - 1), st.integers(2, 6))
-def test_properties_gamma_1_never_silently_wrong(seed, n_states) -> None:
+def test_properties_gamma_1_never_silently_wrong(mdps, seed, n_states) -> None:
     """A policy that can get stuck away from the terminals either raises or (for states not asked
     about) gives nan — never a finite number for a non-terminating start."""
     rng = np.random.default_rng(seed)
-    p, r, term, _ = random_mdp(seed, n_states, 2, dense_terminals=True)
+    p, r, term, _ = mdps.random_arrays(seed, n_states, 2, dense_terminals=True)
     p[0, 0] = np.eye(n_states)[0]  # action 0 in state 0 is a self-loop
     pi = np.zeros((n_states, 2))
     pi[:, 0] = 1.0
@@ -422,3 +415,56 @@ def test_slow_discounted_convergence_is_finished_exactly_and_early(seed: int) ->
     slow = value_iteration(p, r, term, gamma=0.999, exact=False, tol=1e-9, max_iter=100_000)
     assert slow.n_iter > 4 * res.n_iter
     np.testing.assert_allclose(res.values, slow.values, atol=1e-5)
+
+
+# --------------------------------------------------------------------------- the solve core, Q*, evaluator
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(2, 7), st.integers(1, 4), st.floats(0.0, 0.99))
+def test_one_solve_core_batched_equals_one_by_one_and_sparse_equals_dense(
+    mdps, seed, n_states, n_actions, gamma
+):
+    """solve_policy_systems: a batch of policies gives each policy's own solve, dense and sparse agree,
+    and the solution satisfies (I − γ P_π) X = b off the terminals with X = 0 on them."""
+    p, _, term, _ = mdps.random_arrays(seed, n_states, n_actions)
+    rng = np.random.default_rng(seed)
+    pols = rng.dirichlet(np.ones(n_actions), size=(3, n_states))
+    rhs = rng.normal(size=(3, n_states, 2))
+    x = solve_policy_systems(p, pols, rhs, term, gamma)
+    for i in range(3):
+        np.testing.assert_array_equal(
+            solve_policy_systems(p, pols[i : i + 1], rhs[i : i + 1], term, gamma)[0], x[i]
+        )
+        p_pi = np.einsum("sa,sat->st", pols[i], p)
+        keep = ~term
+        lhs = x[i][keep] - gamma * p_pi[np.ix_(keep, keep)] @ x[i][keep]
+        np.testing.assert_allclose(lhs, rhs[i][keep], atol=1e-8)
+    np.testing.assert_array_equal(x[:, term], 0.0)
+    sparse = solve_policy_systems(sp.csr_matrix(p.reshape(-1, n_states)), pols, rhs, term, gamma)
+    np.testing.assert_allclose(sparse, x, atol=1e-9)
+
+
+def test_optimal_q_values_and_warm_policy_iteration(mdps) -> None:
+    p, r, term, _ = mdps.random_arrays(3, 6, 3)
+    q = optimal_q_values(p, r, term, 0.9)
+    np.testing.assert_allclose(q, value_iteration(p, r, term, 0.9).q_values, atol=1e-9)
+    res = warm_policy_iteration(p, r, term, 0.9, np.zeros(6, dtype=np.int64), 100)
+    assert res.converged and res.residual <= 1e-12
+    np.testing.assert_allclose(res.q_values, q, atol=1e-12)
+    # At γ = 1 (value iteration) it agrees with a long sweep on a terminating chain.
+    pc, rc, tc = chain()
+    np.testing.assert_allclose(optimal_q_values(pc, rc, tc, 1.0), value_iteration(pc, rc, tc, 1.0).q_values)
+
+
+def test_evaluator_from_any_tabular_mdp_and_policy_objects(mdps) -> None:
+    """PolicyEvaluator.from_mdp reads a hand-made MDP (true reward φ̄ w) and scores tables and policy
+    objects alike."""
+    from rlhf.policies import TabularPolicy
+
+    mdp = mdps.grid_mdp()
+    ev = PolicyEvaluator.from_mdp(mdp)
+    np.testing.assert_allclose(ev.reward_matrix, mdp.reward_matrix)
+    assert ev.scaled_return(ev.optimal_policy) == pytest.approx(1.0)
+    assert ev.scaled_return(TabularPolicy(ev.optimal_policy)) == pytest.approx(1.0)
+    assert ev.scaled_return(uniform_random_policy(mdp.n_states, 4)) == pytest.approx(0.0, abs=1e-12)

@@ -7,20 +7,26 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from delivery_env import compile_board, delivery_task
 from rlhf.segments import Segments, sample_pairs, sample_segments
 
-MDP = compile_board(delivery_task())
+
+@pytest.fixture(scope="module")
+def MDP(mdps):
+    return mdps.grid_mdp()
 
 
-def test_uniform_starts_and_actions_follow_the_dynamics() -> None:
+def _sparse(p: np.ndarray) -> sp.csr_matrix:
+    return sp.csr_matrix(p.reshape(-1, p.shape[0]))
+
+
+def test_uniform_starts_and_actions_follow_the_dynamics(MDP) -> None:
     segs = sample_segments(
-        MDP.transition_sparse, 20_000, np.random.default_rng(0), start_dist=MDP.initial_state_dist
+        _sparse(MDP.transition_matrix), 20_000, np.random.default_rng(0), start_dist=MDP.initial_state_dist
     )
     assert segs.states.shape == (20_000, 4) and segs.actions.shape == (20_000, 3)
     support = np.flatnonzero(MDP.initial_state_dist > 0)
     counts = np.bincount(segs.start_states, minlength=MDP.n_states)
-    assert set(np.flatnonzero(counts)) == set(support)  # never a terminal or house start
+    assert set(np.flatnonzero(counts)) == set(support)  # never a terminal or wall start
     expected = 20_000 / support.size
     assert np.abs(counts[support] - expected).max() < 5 * np.sqrt(expected)
     action_freq = np.bincount(segs.actions.ravel(), minlength=4) / segs.actions.size
@@ -34,7 +40,7 @@ def test_uniform_starts_and_actions_follow_the_dynamics() -> None:
     np.testing.assert_array_equal(segs.states[:, 1:][absorbing], segs.states[:, :-1][absorbing])
 
 
-def test_exclude_absorbing_and_same_start() -> None:
+def test_exclude_absorbing_and_same_start(MDP) -> None:
     first, second = sample_pairs(
         MDP.transition_matrix,
         3000,
@@ -53,20 +59,21 @@ def test_exclude_absorbing_and_same_start() -> None:
         sample_segments(MDP.transition_matrix, 3, np.random.default_rng(0), exclude_absorbing=True)
 
 
-def test_stochastic_dynamics_record_sampled_next_states() -> None:
-    slippery = compile_board(delivery_task(), slip=0.3)
-    segs = sample_segments(
-        slippery.transition_sparse, 5000, np.random.default_rng(2), start_dist=slippery.initial_state_dist
-    )
-    p = slippery.transition_matrix
+def test_stochastic_dynamics_record_sampled_next_states(MDP) -> None:
+    det = MDP.transition_matrix
+    # Slip: the intended move w.p. 0.7, each of the 3 others w.p. 0.1 (absorbing states stay put).
+    p = 0.7 * det + 0.1 * (det.sum(axis=1, keepdims=True) - det)
+    p[MDP.terminal_mask] = det[MDP.terminal_mask]
+    segs = sample_segments(_sparse(p), 20_000, np.random.default_rng(2), start_dist=MDP.initial_state_dist)
     assert (p[segs.states[:, :-1], segs.actions, segs.states[:, 1:]] > 0).all()
-    intended = MDP.transition_matrix[segs.states[:, 0], segs.actions[:, 0]].argmax(axis=1)
+    s0, a0 = segs.states[:, 0], segs.actions[:, 0]
+    intended = det[s0, a0].argmax(axis=1)
     slipped = (intended != segs.states[:, 1]).mean()
-    # A slip moves in one of the 3 other directions w.p. 0.3; it lands on the intended cell only on bumps.
-    assert 0.15 < slipped < 0.32
+    expected = (1.0 - p[s0, a0, intended]).mean()  # lands on the intended cell only by bumping into it
+    assert abs(slipped - expected) < 5 * np.sqrt(expected * (1 - expected) / s0.size)
 
 
-def test_seeded_and_validated() -> None:
+def test_seeded_and_validated(MDP) -> None:
     a = sample_segments(MDP.transition_matrix, 50, np.random.default_rng(9), length=5)
     b = sample_segments(MDP.transition_matrix, 50, np.random.default_rng(9), length=5)
     np.testing.assert_array_equal(a.states, b.states)
@@ -75,7 +82,7 @@ def test_seeded_and_validated() -> None:
     with pytest.raises(ValueError, match="length >= 1"):
         sample_segments(MDP.transition_matrix, 5, np.random.default_rng(0), length=0)
     with pytest.raises(ValueError, match="no state has positive probability"):
-        sample_segments(MDP.transition_matrix, 5, np.random.default_rng(0), start_dist=np.zeros(100))
+        sample_segments(MDP.transition_matrix, 5, np.random.default_rng(0), start_dist=np.zeros(MDP.n_states))
     with pytest.raises(ValueError, match="do not match"):
         Segments(np.zeros((2, 3), dtype=int), np.zeros((2, 3), dtype=int))
 
@@ -107,18 +114,18 @@ def test_next_state_frequencies_match_the_transition_probabilities() -> None:
     np.testing.assert_array_equal(sparse.actions, segs.actions)
 
 
-def test_bad_starts_masks_and_retry_caps() -> None:
+def test_bad_starts_masks_and_retry_caps(MDP) -> None:
     p = MDP.transition_matrix
     rng = np.random.default_rng(0)
-    with pytest.raises(ValueError, match=r"start_states: state -1 is outside 0\.\.99"):
+    with pytest.raises(ValueError, match=r"start_states: state -1 is outside 0\.\.19"):
         sample_segments(p, 2, rng, start_states=np.array([0, -1]))
-    with pytest.raises(ValueError, match=r"start_states: state 100 is outside 0\.\.99"):
-        sample_segments(p, 2, rng, start_states=np.array([100, 0]))
+    with pytest.raises(ValueError, match=r"start_states: state 20 is outside 0\.\.19"):
+        sample_segments(p, 2, rng, start_states=np.array([20, 0]))
     with pytest.raises(ValueError, match="start_states: expected integer state indices"):
         sample_segments(p, 2, rng, start_states=np.array([0.5, 1.0]))
-    with pytest.raises(ValueError, match=r"start_dist: expected shape \(100,\), got \(99,\)"):
-        sample_segments(p, 2, rng, start_dist=np.ones(99) / 99)
-    with pytest.raises(ValueError, match=r"terminal_mask: expected shape \(100,\), got \(3,\)"):
+    with pytest.raises(ValueError, match=r"start_dist: expected shape \(20,\), got \(19,\)"):
+        sample_segments(p, 2, rng, start_dist=np.ones(19) / 19)
+    with pytest.raises(ValueError, match=r"terminal_mask: expected shape \(20,\), got \(3,\)"):
         sample_segments(p, 2, rng, terminal_mask=np.zeros(3, dtype=bool))
     with pytest.raises(ValueError, match="max_tries must be at least 1"):
         sample_segments(p, 2, rng, max_tries=0)
@@ -134,14 +141,14 @@ def test_bad_starts_masks_and_retry_caps() -> None:
         max_tries=1,
     )
     assert len(segs) == 4 and not segs.has_absorbing(MDP.terminal_mask).any()
-    # A start next to the goal (row 7, col 9; the goal is below it) cannot always avoid it in one try.
+    # A start next to the goal (row 2, col 4; the goal is below it) cannot always avoid it in one try.
     with pytest.raises(ValueError, match="could not avoid absorbing transitions in 1 tries"):
         sample_segments(
             p,
             200,
             rng,
             length=3,
-            start_states=np.full(200, 79),
+            start_states=np.full(200, 14),
             terminal_mask=MDP.terminal_mask,
             exclude_absorbing=True,
             max_tries=1,

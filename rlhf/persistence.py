@@ -1,0 +1,194 @@
+"""One save format for everything ``rlhf`` saves: a folder with ``config.json`` and arrays.
+
+Learners, policy sets, tabular policies and Q-learning models are saved the same way::
+
+    path/
+      config.json     {"class": ..., "format_version": ..., ...}  (what the object is, its settings)
+      arrays.npz      plain arrays (no pickles; read with allow_pickle=False), if any
+      model.pt        a torch state_dict (read with weights_only=True), for torch modules
+      <child>/        a saved part of the object, in this same format (e.g. a learner's policy set)
+
+The folder is written beside its target under a temporary name and renamed into place, so a reader
+never sees half a save; an earlier save at ``path`` is replaced, any other non-empty folder is refused.
+Reading a missing, corrupt or hostile file raises ``ValueError`` with one line naming the file and
+what is wrong — never a pickle, zip or torch error.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import secrets
+import shutil
+import warnings
+import zipfile
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rlhf.io import atomic_open, write_json, write_npz
+
+if TYPE_CHECKING:
+    import torch
+
+__all__ = [
+    "ARRAYS_FILE",
+    "CONFIG_FILE",
+    "STATE_FILE",
+    "atomic_folder",
+    "read_arrays",
+    "read_config",
+    "read_state_dict",
+    "write_folder",
+]
+
+CONFIG_FILE = "config.json"
+ARRAYS_FILE = "arrays.npz"
+STATE_FILE = "model.pt"
+
+#: Largest array member (uncompressed bytes, as the zip directory declares it) :func:`read_arrays` reads.
+MAX_ARRAY_BYTES = 1 << 31
+
+#: Largest config.json read.
+MAX_CONFIG_BYTES = 1 << 20
+
+
+@contextlib.contextmanager
+def atomic_folder(path: str | os.PathLike[str]) -> Iterator[Path]:
+    """Yield an empty temporary folder beside ``path``; on success it replaces ``path``.
+
+    Raises:
+        ValueError: if ``path`` is a file, or a non-empty folder that is not an earlier save (no
+            ``config.json``): saving never deletes what it did not write.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{path}: exists and is not a folder")
+    if path.is_dir() and any(path.iterdir()) and not (path / CONFIG_FILE).is_file():
+        raise ValueError(
+            f"{path}: a non-empty folder that holds no saved object ({CONFIG_FILE}); choose another"
+        )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.{secrets.token_hex(4)}.tmp"
+    tmp.mkdir()
+    try:
+        yield tmp
+        if path.exists():
+            old = path.parent / f".{path.name}.{secrets.token_hex(4)}.old"
+            os.replace(path, old)
+            os.replace(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def write_folder(
+    folder: Path,
+    config: Mapping[str, Any],
+    arrays: Mapping[str, NDArray[Any]] | None = None,
+    state_dict: Mapping[str, torch.Tensor] | None = None,
+) -> None:
+    """Write ``config.json`` (last), ``arrays.npz`` and ``model.pt`` into ``folder`` (e.g. an :func:`atomic_folder`)."""
+    if arrays:
+        write_npz(folder / ARRAYS_FILE, **dict(arrays))
+    if state_dict is not None:
+        import torch
+
+        with atomic_open(folder / STATE_FILE, "wb") as f:
+            torch.save({k: v.detach().cpu() for k, v in state_dict.items()}, f)
+    write_json(folder / CONFIG_FILE, dict(config))
+
+
+def read_config(
+    path: str | os.PathLike[str], kind: str | Sequence[str], format_version: int
+) -> dict[str, Any]:
+    """Read ``path/config.json`` and check its ``class`` (one of ``kind``) and ``format_version``.
+
+    Raises:
+        ValueError: the file is missing, too large, not a JSON object, or of another class / version.
+    """
+    file = Path(path) / CONFIG_FILE
+    kinds = (kind,) if isinstance(kind, str) else tuple(kind)
+    try:
+        if file.stat().st_size > MAX_CONFIG_BYTES:
+            raise ValueError(f"{file}: larger than {MAX_CONFIG_BYTES} bytes; not a saved config")
+        text = file.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ValueError(f"{file}: cannot read the saved config ({e.strerror or e})") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{file}: not UTF-8 text; not a saved config") from None
+    try:
+        config = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{file}: not valid JSON (line {e.lineno}: {e.msg})") from None
+    except RecursionError:
+        raise ValueError(f"{file}: JSON nested too deeply; not a saved config") from None
+    if not isinstance(config, dict):
+        raise ValueError(f"{file}: expected a JSON object, got {type(config).__name__}")
+    if config.get("class") not in kinds:
+        raise ValueError(f"{file}: holds a {config.get('class')!r}, expected {' or '.join(kinds)}")
+    if config.get("format_version") != format_version:
+        raise ValueError(
+            f"{file}: format_version {config.get('format_version')!r}, expected {format_version}"
+        )
+    return config
+
+
+def read_arrays(path: str | os.PathLike[str], names: Sequence[str]) -> dict[str, NDArray[Any]]:
+    """Read the arrays ``names`` from ``path/arrays.npz`` (no pickles, size-checked).
+
+    Raises:
+        ValueError: the file is missing or not an ``.npz`` archive, an array is missing, declares
+            more than :data:`MAX_ARRAY_BYTES`, holds objects, or cannot be read.
+    """
+    file = Path(path) / ARRAYS_FILE
+    try:
+        with zipfile.ZipFile(file) as zf:
+            sizes = {info.filename: info.file_size for info in zf.infolist()}
+        for name in names:
+            size = sizes.get(f"{name}.npy")
+            if size is None:
+                raise ValueError(f"{file}: array {name!r} missing")
+            if size > MAX_ARRAY_BYTES:
+                raise ValueError(f"{file}: array {name!r} declares {size} bytes (limit {MAX_ARRAY_BYTES})")
+        with np.load(file, allow_pickle=False) as data:
+            return {name: np.array(data[name]) for name in names}
+    except ValueError as e:
+        if str(e).startswith(str(file)):
+            raise
+        raise ValueError(f"{file}: cannot read the arrays ({e})") from None
+    except Exception as e:  # zip, header and decompression errors of a corrupt or hostile file
+        raise ValueError(f"{file}: cannot read the arrays ({type(e).__name__}: {e})") from None
+
+
+def read_state_dict(path: str | os.PathLike[str], device: Any = "cpu") -> dict[str, torch.Tensor]:
+    """Read ``path/model.pt`` with ``torch.load(weights_only=True)`` onto ``device``.
+
+    Raises:
+        ValueError: the file is missing, corrupt, holds anything but tensors, or cannot be unpickled
+            under ``weights_only`` (a hostile file).
+    """
+    import torch
+
+    file = Path(path) / STATE_FILE
+    if not file.is_file():
+        raise ValueError(f"{file}: missing (a saved model needs its state_dict)")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # e.g. "Detected pickle protocol 4": noise here
+            state = torch.load(file, map_location=device, weights_only=True)
+    except Exception as e:  # UnpicklingError, EOFError, RuntimeError (zip), ...: all mean "bad file"
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise ValueError(f"{file}: not a readable state_dict ({type(e).__name__}: {first})") from None
+    if not isinstance(state, dict) or not all(
+        isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()
+    ):
+        raise ValueError(f"{file}: expected a state_dict (names to tensors)")
+    return state
