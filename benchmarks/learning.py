@@ -45,9 +45,17 @@ sys.path.insert(0, str(ROOT))
 
 from delivery_env import compile_board, delivery_task  # noqa: E402
 from delivery_env.board import Board  # noqa: E402
+from rlhf.evaluation import PolicyEvaluator  # noqa: E402
 from rlhf.labelers import make_synthetic_dataset  # noqa: E402
-from rlhf.learners import AdvantageLearner, PartialReturnLearner, PreferenceLearner, RegretLearner  # noqa: E402
-from rlhf.planning import PolicyEvaluator  # noqa: E402
+from rlhf.learners import (  # noqa: E402
+    AdvantageLearner,
+    ExactRegretLearner,
+    PartialReturnLearner,
+    PreferenceLearner,
+    RegretLearner,
+    RewardLearner,
+)
+from rlhf.models import LinearScore  # noqa: E402
 from rlhf.successor_features import generate_policy_set  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
@@ -130,12 +138,13 @@ def print_row(r: Row) -> None:
     )
 
 
-def _evaluate(learner: PreferenceLearner, ev: PolicyEvaluator) -> dict[str, float]:
+def _evaluate(learner: PreferenceLearner[Any], ev: PolicyEvaluator) -> dict[str, float]:
     if isinstance(learner, AdvantageLearner):
         return {
             "greedy Â*": ev.scaled_return(learner.greedy_policy()),
-            "r̂=Â*": ev.scaled_return(learner.policy()),
+            "r̂=Â*": ev.scaled_return(learner.policy_from_advantage_as_reward()),
         }
+    assert isinstance(learner, RewardLearner)
     return {"r̂": ev.scaled_return(learner.policy())}
 
 
@@ -144,7 +153,7 @@ def run_unit(
     model: str,
     dataset: Any,
     data_s: float,
-    make: Callable[[], PreferenceLearner],
+    make: Callable[[], PreferenceLearner[Any]],
     ev: PolicyEvaluator,
     ref_key: str | None = None,
 ) -> Row:
@@ -172,9 +181,9 @@ def run_unit(
         sr,
         extra={"setup_s": t1 - t0, "learn_s": t2 - t1, "eval_s": t3 - t2, "data_s": data_s},
     )
-    if getattr(learner, "policy_set", None) is not None:
-        row.extra["n_policies"] = len(learner.policy_set)  # type: ignore[attr-defined]
-    if learner.features == "reward":
+    if isinstance(learner, RegretLearner):
+        row.extra["n_policies"] = len(learner.policy_set)
+    if isinstance(learner, RewardLearner) and isinstance(learner.reward_score, LinearScore):
         row.extra["weights"] = [round(float(w), 4) for w in learner.weights]
     if ref_key is not None:
         ref = REF[ref_key]
@@ -287,7 +296,7 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     "P_regret exact r̂ (ours: default)",
                     ds,
                     data_s,
-                    lambda: RegretLearner(mdp, features="tabular", method="exact"),
+                    lambda: ExactRegretLearner(mdp, features="tabular"),
                     ev,
                 )
             )
@@ -318,7 +327,7 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     "P_regret exact r̂ (ours: default)",
                     ds,
                     data_s,
-                    lambda: RegretLearner(mdp, method="exact"),
+                    lambda: ExactRegretLearner(mdp),
                     ev,
                 )
             )
@@ -377,7 +386,7 @@ def bench_delivery_human(long: bool) -> list[Row]:
             "P_regret exact (ours: default)",
             ds,
             data_s,
-            lambda: RegretLearner(mdp, method="exact"),
+            lambda: ExactRegretLearner(mdp),
             ev,
         ),
         run_unit(

@@ -211,11 +211,12 @@ def learner_settings(n_steps: int | None, learning_rate: float | None) -> dict[s
     from rlhf.learners import AdvantageLearner, PreferenceLearner
 
     params = inspect.signature(PreferenceLearner.__init__).parameters
-    lr = AdvantageLearner._default_lr("tabular") if learning_rate is None else float(learning_rate)
+    defaults = AdvantageLearner.training_defaults()
+    lr = defaults.learning_rate if learning_rate is None else float(learning_rate)
     return {
         "learning_rate": float(lr),
-        "n_steps": int(AdvantageLearner._default_n_steps if n_steps is None else n_steps),
-        "init_std": float(params["init_std"].default),
+        "n_steps": int(defaults.n_steps if n_steps is None else n_steps),
+        "init_std": float(inspect.signature(AdvantageLearner.__init__).parameters["init_std"].default),
         "optimizer": str(params["optimizer"].default),
         "select_best": bool(params["select_best"].default),
     }

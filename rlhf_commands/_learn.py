@@ -67,16 +67,17 @@ def learn_reward(
         ``(reward_matrix (S, A), info)``; ``info`` holds JSON-able facts of the fit (final loss,
         learned weights for linear features, train seconds).
     """
-    from rlhf.learners import PartialReturnLearner, RegretLearner
+    from rlhf.learners import ExactRegretLearner, PartialReturnLearner, RegretLearner
 
     t0 = time.perf_counter()
     common = {"features": features, "seed": int(seed) & 0x7FFF_FFFF, "device": "cpu"}
     learner: Any
     if model == "partial_return":
         learner = PartialReturnLearner(mdp, **common)
+    elif model == "regret" and method == "exact":
+        learner = ExactRegretLearner(mdp, gamma=gamma, **common)
     elif model == "regret":
-        extra = {"policy_set": policy_set} if method == "successor_features" else {}
-        learner = RegretLearner(mdp, method=method, gamma=gamma, **extra, **common)
+        learner = RegretLearner(mdp, gamma=gamma, policy_set=policy_set, **common)
     else:
         raise ValueError(f"model: expected 'partial_return' or 'regret', got {model!r}")
     t1 = time.perf_counter()
@@ -86,9 +87,9 @@ def learn_reward(
         "setup_seconds": t1 - t0,
         "train_seconds": t2 - t1,
         "final_loss": float(learner.loss(dataset)),
-        "n_steps": int(getattr(learner, "n_steps_done_", 0)),
+        "n_steps": int(learner.n_steps_done_),
     }
-    if model == "regret" and getattr(learner, "policy_set", None) is not None:
+    if isinstance(learner, RegretLearner):
         info["n_policies"] = len(learner.policy_set)
     if features == "reward":
         info["weights"] = np.asarray(learner.weights, dtype=np.float64).ravel().tolist()

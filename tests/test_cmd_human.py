@@ -31,7 +31,6 @@ def test_partitions_are_disjoint_equal_and_seeded():
 def quick_run(tmp_path_factory):
     if not HUMAN.is_dir():
         pytest.skip(f"human data not found at {HUMAN}")
-    pytest.importorskip("rlhf.learners", reason="the learners are not in this checkout yet")
     out = tmp_path_factory.mktemp("human") / "run"
     args = [
         "human",

@@ -9,8 +9,6 @@ import pytest
 
 import train
 
-pytest.importorskip("rlhf.learners", reason="the learners (issue 3/4) are not in this checkout yet")
-
 REFERENCE_MDPS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "reference_mdps"
 # The --quick path (sizes 300 and 1000, both label kinds, both models) on 2 of its 4 MDPs, to keep
 # the suite fast: 16 cells.

@@ -1,0 +1,221 @@
+"""The optimisation loop's parts: optimiser construction, one step (hand-derived or autograd), minibatches
+and best-loss selection. Every step is ``torch.optim``'s Adam or L-BFGS.
+
+The autograd steps use the optimiser objects (``torch.optim.Adam``, ``torch.optim.LBFGS``). The
+hand-derived steps call the functional form of the same update, ``torch.optim.adam.adam`` (public:
+the function ``Adam.step`` runs) with ``fused=True``, on moments kept here: ``Adam.step`` adds about
+60 µs of bookkeeping per call and its first construction imports TorchDynamo (≈ 1.5 s of CPU per
+process), more than a whole hand-derived step costs (``benchmarks/learning.py``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch.optim.adam import adam as adam_update
+
+from rlhf.learners._gradients import ScoreVJP, loss_and_gradients
+from rlhf.models import PairBatch, PreferenceModel, ScoreModel
+
+__all__ = [
+    "AnalyticStep",
+    "AutogradStep",
+    "BestParameters",
+    "Minibatches",
+    "OptimizerName",
+    "make_optimizer",
+    "objective",
+    "warmup_factor",
+]
+
+OptimizerName = Literal["adam", "lbfgs"]
+
+
+def make_optimizer(
+    params: Sequence[torch.nn.Parameter], name: OptimizerName, learning_rate: float, warmup_steps: int
+) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR | None]:
+    """``torch.optim.Adam`` or ``torch.optim.LBFGS`` (strong-Wolfe line search, one iteration per step),
+    with a linear learning-rate warm-up over ``warmup_steps`` steps."""
+    opt: torch.optim.Optimizer
+    if name == "adam":
+        opt = torch.optim.Adam(params, lr=learning_rate)
+    else:
+        opt = torch.optim.LBFGS(
+            params, lr=learning_rate, max_iter=1, history_size=20, line_search_fn="strong_wolfe"
+        )
+    scheduler = None
+    if warmup_steps > 0:
+        scheduler = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: warmup_factor(i + 1, warmup_steps))
+    return opt, scheduler
+
+
+def warmup_factor(step: int, warmup_steps: int) -> float:
+    """The learning-rate factor of optimisation step ``step`` (1-based): ``min(1, step / warmup_steps)``."""
+    return min(1.0, step / warmup_steps) if warmup_steps > 0 else 1.0
+
+
+def objective(
+    model: PreferenceModel[ScoreModel], pairs: PairBatch, weight_decay: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 1 (mean cross-entropy with soft labels, by ``binary_cross_entropy_with_logits``) plus
+    ``weight_decay · ‖θ‖² / 2`` over the score's parameters; returns ``(loss, logits.detach())``."""
+    logits = model.logits(pairs)
+    loss = F.binary_cross_entropy_with_logits(logits, pairs.labels)
+    if weight_decay:
+        loss = loss + 0.5 * weight_decay * sum((p**2).sum() for p in model.score.parameters())
+    return loss, logits.detach()
+
+
+class BestParameters:
+    """The parameters with the lowest (full-batch) loss seen, kept on the device: no host sync per step.
+
+    A step's loss is that of the parameters *before* the step; :meth:`observe` must see them then.
+    """
+
+    def __init__(self, params: Sequence[torch.nn.Parameter], enabled: bool, device: torch.device) -> None:
+        self.enabled = enabled
+        self.loss = torch.tensor(math.inf, dtype=torch.float64, device=device)
+        self.state = [p.detach().clone() for p in params] if enabled else []
+
+    def observe(self, loss: torch.Tensor, params: Sequence[torch.Tensor]) -> None:
+        if not self.enabled:
+            return
+        with torch.no_grad():
+            better = loss < self.loss
+            self.loss = torch.where(better, loss, self.loss)
+            for b, p in zip(self.state, params):
+                torch.where(better, p, b, out=b)
+
+    def restore_if_better(self, final_loss: float, params: Sequence[torch.nn.Parameter]) -> float:
+        """Put the best parameters back if their loss is below ``final_loss``; return the loss kept."""
+        best = float(self.loss)
+        if self.enabled and best < final_loss:
+            with torch.no_grad():
+                for p, v in zip(params, self.state):
+                    p.copy_(v)
+            return best
+        return final_loss
+
+
+class Minibatches:
+    """Pair indices of ``size`` from a fresh random permutation each pass (drawn from ``generator``)."""
+
+    def __init__(self, n: int, size: int, generator: torch.Generator, device: torch.device) -> None:
+        self.n, self.size, self.generator, self.device = n, size, generator, device
+        self.perm = torch.empty(0, dtype=torch.long)
+        self.cursor = 0
+
+    def next(self) -> torch.Tensor:
+        if self.cursor + self.size > self.perm.numel():
+            self.perm = torch.randperm(self.n, generator=self.generator).to(self.device)
+            self.cursor = 0
+        rows = self.perm[self.cursor : self.cursor + self.size]
+        self.cursor += self.size
+        return rows
+
+
+class AnalyticStep:
+    """One Adam step on hand-derived gradients (no autograd graph), by ``torch.optim.adam.adam``.
+
+    Adam's defaults (betas 0.9, 0.999, eps 1e-8, no weight decay or amsgrad) and the learners' linear
+    warm-up, exactly as ``torch.optim.Adam`` with a ``LambdaLR`` of :func:`warmup_factor` would step.
+    """
+
+    def __init__(
+        self,
+        model: PreferenceModel[ScoreModel],
+        pairs: PairBatch,
+        score_vjp: ScoreVJP,
+        params: Sequence[torch.nn.Parameter],
+        *,
+        learning_rate: float,
+        warmup_steps: int,
+        weight_decay: float,
+        fit_score: bool,
+        fit_beta: bool,
+    ) -> None:
+        self.model, self.pairs, self.score_vjp = model, pairs, score_vjp
+        self.params: list[torch.Tensor] = list(params)
+        self.learning_rate, self.warmup_steps = learning_rate, warmup_steps
+        self.weight_decay, self.fit_score, self.fit_beta = weight_decay, fit_score, fit_beta
+        self.fixed_beta = None if fit_beta else model.scale().detach()
+        self.exp_avgs = [torch.zeros_like(p) for p in self.params]
+        self.exp_avg_sqs = [torch.zeros_like(p) for p in self.params]
+        self.state_steps = [torch.zeros((), dtype=torch.float32, device=p.device) for p in self.params]
+        self.fused = all(p.device.type in ("cpu", "cuda") for p in self.params)
+        self.step_count = 0
+
+    def __call__(self, rows: torch.Tensor | None, best: BestParameters) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.no_grad():
+            loss, z, grads = loss_and_gradients(
+                self.model,
+                self.score_vjp,
+                self.pairs.labels,
+                rows,
+                beta=self.fixed_beta,
+                weight_decay=self.weight_decay,
+                fit_score=self.fit_score,
+                fit_beta=self.fit_beta,
+            )
+            best.observe(loss, self.params)
+            self.step_count += 1
+            adam_update(
+                self.params,
+                grads,
+                self.exp_avgs,
+                self.exp_avg_sqs,
+                [],
+                self.state_steps,
+                foreach=None if self.fused else True,
+                fused=self.fused or None,
+                amsgrad=False,
+                beta1=0.9,
+                beta2=0.999,
+                lr=self.learning_rate * warmup_factor(self.step_count, self.warmup_steps),
+                weight_decay=0.0,
+                eps=1e-8,
+                maximize=False,
+            )
+        return loss, z
+
+
+class AutogradStep:
+    """One optimiser step on autograd gradients of :func:`objective` (Adam, or L-BFGS with a closure)."""
+
+    def __init__(
+        self,
+        model: PreferenceModel[ScoreModel],
+        pairs: PairBatch,
+        params: Sequence[torch.nn.Parameter],
+        optimizer: torch.optim.Optimizer,
+        weight_decay: float,
+    ) -> None:
+        self.model, self.pairs, self.params = model, pairs, list(params)
+        self.optimizer, self.weight_decay = optimizer, weight_decay
+        self.lbfgs = isinstance(optimizer, torch.optim.LBFGS)
+
+    def __call__(self, rows: torch.Tensor | None, best: BestParameters) -> tuple[torch.Tensor, torch.Tensor]:
+        pairs = self.pairs if rows is None else self.pairs[rows]
+        first: dict[str, torch.Tensor] = {}
+
+        def closure() -> torch.Tensor:
+            self.optimizer.zero_grad()
+            loss, logits = objective(self.model, pairs, self.weight_decay)
+            loss.backward()  # type: ignore[no-untyped-call]
+            if "loss" not in first:
+                first["loss"], first["logits"] = loss.detach(), logits
+            return loss
+
+        if self.lbfgs:
+            before = [p.detach().clone() for p in self.params]
+            self.optimizer.step(closure)  # type: ignore[arg-type]  # LBFGS takes a tensor-returning closure
+            best.observe(first["loss"], before)
+        else:
+            closure()
+            best.observe(first["loss"], self.params)
+            self.optimizer.step()
+        return first["loss"], first["logits"]
