@@ -2,7 +2,7 @@
 
 :class:`PolicyEvaluationCallback` is an SB3 :class:`~stable_baselines3.common.callbacks.BaseCallback`.
 Every ``eval_freq`` environment steps it takes the agent's current greedy policy as an ``(S, A)``
-table and scores it exactly (:class:`rlhf.planning.PolicyEvaluator`, a linear solve, no rollouts)
+table and scores it exactly (:class:`rlhf.evaluation.PolicyEvaluator`, a linear solve, no rollouts)
 under the true reward — whatever reward the agent is trained on (a learned ``r̂``, ``Â*``, ...). It
 records ``eval/scaled_return`` and ``eval/average_return`` on the model's logger and keeps the curve
 (:attr:`~PolicyEvaluationCallback.timesteps`, :attr:`~PolicyEvaluationCallback.scaled_returns`).
@@ -21,36 +21,64 @@ How the greedy policy is read from the model:
 
 from __future__ import annotations
 
-from typing import Any, Callable, Sequence
+from collections import deque
+from typing import Any, Callable, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
 from stable_baselines3.common.callbacks import BaseCallback
 
-from rlhf.planning import PolicyEvaluator, max_entropy_optimal_policy, scaled_return
+from rlhf.evaluation import PolicyEvaluator
+from rlhf.planning import GREEDY_TIE_TOL, greedy_policy, scaled_return
+from rlhf.types import PolicyTable
 
-__all__ = ["PolicyEvaluationCallback", "TqdmCallback", "area_above_curve", "greedy_policy_table"]
+__all__ = [
+    "PolicyEvaluationCallback",
+    "QTableAgent",
+    "TqdmCallback",
+    "TrueRewardCallback",
+    "area_above_curve",
+    "current_policy_table",
+]
 
 
-def greedy_policy_table(
-    model: Any, n_states: int, n_actions: int, tie_tol: float = 1e-6
+@runtime_checkable
+class QTableAgent(Protocol):
+    """An agent that acts greedily in an ``(S, A)`` table of Q-values (e.g. :class:`rlhf.qlearning.QLearning`)."""
+
+    @property
+    def q_table(self) -> NDArray[np.float64]: ...
+
+
+@runtime_checkable
+class Predictor(Protocol):
+    """SB3's ``PolicyPredictor``: ``predict(observation, state, episode_start, deterministic)``."""
+
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = False
+    ) -> tuple[Any, Any]: ...
+
+
+def current_policy_table(
+    model: QTableAgent | PolicyTable | Predictor,
+    n_states: int,
+    n_actions: int,
+    tie_tol: float = GREEDY_TIE_TOL,
 ) -> NDArray[np.float64]:
-    """The current greedy policy of ``model`` as an ``(S, A)`` table (see the module docstring).
+    """The policy ``model`` acts by now, as an ``(S, A)`` table.
 
-    Args:
-        model: a :class:`~rlhf.qlearning.QLearning`, a :class:`~rlhf.policies.TabularPolicy`, or an SB3
-            model / anything with SB3's ``predict``.
-        n_states: ``S``.
-        n_actions: ``A``.
-        tie_tol: tie tolerance for Q tables.
+    * a :class:`QTableAgent` (:class:`~rlhf.qlearning.QLearning`): :func:`rlhf.planning.greedy_policy` of
+      its Q table (uniform over actions within ``tie_tol`` of the max; unvisited states are uniform);
+    * a policy object with ``probabilities`` (:class:`~rlhf.policies.TabularPolicy`): that table;
+    * anything else with SB3's ``predict`` (DQN, PPO, ...): ``predict(np.arange(S), deterministic=True)``
+      — SB3 one-hot encodes ``Discrete`` observations itself — as a deterministic table.
 
     Raises:
         ValueError: if the table has the wrong shape or ``predict`` returns out-of-range actions.
     """
-    q_table = getattr(model, "q_table", None)
-    if q_table is not None:
-        table = max_entropy_optimal_policy(np.asarray(q_table), tie_tol)
-    elif getattr(model, "probabilities", None) is not None:
+    if isinstance(model, QTableAgent):
+        table = greedy_policy(np.asarray(model.q_table), tie_tol)
+    elif isinstance(model, PolicyTable):
         table = np.asarray(model.probabilities, dtype=np.float64)
     else:
         actions, _ = model.predict(np.arange(n_states), deterministic=True)
@@ -128,10 +156,10 @@ class PolicyEvaluationCallback(BaseCallback):
         eval_freq: env steps between evaluations (counted as ``model.num_timesteps``, i.e. summed
             over vectorised envs).
         tie_tol: tie tolerance for Q tables.
-        policy_fn: optional ``model -> (S, A)`` policy table, overriding the default extraction.
+        policy_fn: optional ``model -> (S, A)`` policy table, overriding :func:`current_policy_table`.
         eval_at_start: also evaluate before the first step (the curve then starts at step 0).
         eval_at_end: also evaluate when training ends, if the last evaluation is older.
-        log_prefix: logger key prefix (``eval/scaled_return``).
+        log_prefix: logger key prefix (``eval/scaled_return``, ``eval/mean_reward``).
         dump: dump the logger after each evaluation, so every point reaches TensorBoard/CSV.
         verbose: 1 prints each evaluation.
 
@@ -145,7 +173,7 @@ class PolicyEvaluationCallback(BaseCallback):
         self,
         evaluator: PolicyEvaluator,
         eval_freq: int,
-        tie_tol: float = 1e-6,
+        tie_tol: float = GREEDY_TIE_TOL,
         policy_fn: Callable[[Any], NDArray[np.float64]] | None = None,
         eval_at_start: bool = True,
         eval_at_end: bool = True,
@@ -183,10 +211,10 @@ class PolicyEvaluationCallback(BaseCallback):
 
     # ------------------------------------------------------------------ evaluation
     def policy_table(self) -> NDArray[np.float64]:
-        """The model's current greedy policy ``(S, A)``."""
+        """The policy the model acts by now, ``(S, A)`` (:func:`current_policy_table` or ``policy_fn``)."""
         if self.policy_fn is not None:
             return np.asarray(self.policy_fn(self.model), dtype=np.float64)
-        return greedy_policy_table(
+        return current_policy_table(
             self.model, self.evaluator.n_states, self.evaluator.n_actions, self.tie_tol
         )
 
@@ -199,7 +227,7 @@ class PolicyEvaluationCallback(BaseCallback):
         self.scaled_returns.append(float(scaled))
         self.average_returns.append(float(average))
         self.logger.record(f"{self.log_prefix}/scaled_return", float(scaled))
-        self.logger.record(f"{self.log_prefix}/average_return", float(average))
+        self.logger.record(f"{self.log_prefix}/mean_reward", float(average))
         if self.dump:
             self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
             self.logger.dump(self.num_timesteps)
@@ -261,3 +289,46 @@ class TqdmCallback(BaseCallback):
             self._bar.n = min(self.total, self.num_timesteps - self._start)
             self._bar.close()
             self._bar = None
+
+
+class TrueRewardCallback(BaseCallback):
+    """Log ``rollout/ep_true_rew_mean``: the mean true return of the last ``window`` training episodes.
+
+    Reads ``info["original_reward"]`` (the env's own reward, kept by
+    :class:`rlhf.wrappers.LearnedRewardWrapper`) from each sub-environment at every step; an agent
+    trained on a learned reward then shows both its learned-reward ``rollout/ep_rew_mean`` (SB3's) and
+    the true one. Steps without ``original_reward`` are ignored.
+
+    Attributes:
+        episode_returns: true returns of the last ``window`` finished episodes.
+    """
+
+    def __init__(self, window: int = 100, key: str = "rollout/ep_true_rew_mean") -> None:
+        super().__init__(0)
+        self.key = key
+        self.episode_returns: deque[float] = deque(maxlen=int(window))
+        self._running: NDArray[np.float64] = np.zeros(0)
+
+    def _on_step(self) -> bool:
+        infos = self.locals.get("infos", [])
+        dones = np.asarray(self.locals.get("dones", np.zeros(len(infos), dtype=bool)), dtype=bool)
+        if self._running.shape != (len(infos),):
+            self._running = np.zeros(len(infos))
+        ended = False
+        for i, info in enumerate(infos):
+            if "original_reward" in info:
+                self._running[i] += float(info["original_reward"])
+            if dones[i]:
+                self.episode_returns.append(float(self._running[i]))
+                self._running[i] = 0.0
+                ended = True
+        if ended:
+            self._record()
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self._record()
+
+    def _record(self) -> None:
+        if self.episode_returns:
+            self.logger.record(self.key, float(np.mean(self.episode_returns)))

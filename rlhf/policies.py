@@ -4,11 +4,12 @@ Every policy here meets SB3's ``PolicyPredictor`` protocol,
 ``predict(observation, state=None, episode_start=None, deterministic=False) -> (actions, state)``,
 so ``stable_baselines3.common.evaluation.evaluate_policy`` runs on them, and it exposes the full
 ``(S, A)`` table of action probabilities (:attr:`TabularPolicy.probabilities`) for exact policy
-evaluation (:class:`rlhf.planning.PolicyEvaluator`).
+evaluation (:class:`rlhf.evaluation.PolicyEvaluator`).
 
 * :class:`TabularPolicy` — any ``(S, A)`` table of action probabilities;
-* :class:`GreedyAdvantagePolicy` — ``π(s) = argmax_a Â*(s, a)`` (thesis §7, "greedy Â*"): no RL and
-  no environment samples needed;
+* :class:`GreedyAdvantagePolicy` — greedy Â* (thesis §7): uniform over the actions within a tie
+  tolerance of ``max_a Â*(s, a)`` (:func:`rlhf.planning.greedy_policy`); no RL and no environment
+  samples needed;
 * :meth:`TabularPolicy.from_reward` — the policy a learned reward ``r̂`` induces: value iteration on
   ``r̂``, then the maximum-entropy optimal policy (uniform over near-optimal actions, thesis §5).
 
@@ -26,16 +27,28 @@ array ``(n, S)``, one-hot rows         a batch of one-hot states          ``(n,)
 
 A float ``(n,)`` array whose entries are whole numbers and which is not a single one-hot vector is
 a batch of indices. The ``state`` (recurrent hidden state) is returned unchanged (``None``).
+
+Both save to and load from a folder (``config.json`` + ``arrays.npz``, :mod:`rlhf.persistence`).
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from rlhf.planning import DEFAULT_GAMMA, Transition, max_entropy_optimal_policy, value_iteration
+from rlhf.arrays import Transition, readonly
+from rlhf.persistence import atomic_folder, read_arrays, read_config, write_folder
+from rlhf.planning import (
+    DEFAULT_GAMMA,
+    GREEDY_TIE_TOL,
+    greedy_policy,
+    max_entropy_optimal_policy,
+    value_iteration,
+)
+from rlhf.types import MDPArrays, TabularMDP, as_tabular_mdp
 
 __all__ = [
     "GreedyAdvantagePolicy",
@@ -46,12 +59,10 @@ __all__ = [
 ]
 
 
-def _readonly(a: NDArray) -> NDArray:
-    a.flags.writeable = False
-    return a
+POLICY_FORMAT_VERSION = 1
 
 
-def _is_one_hot_rows(x: NDArray) -> bool:
+def _is_one_hot_rows(x: NDArray[Any]) -> bool:
     return bool(np.all((x == 0) | (x == 1)) and np.all(x.sum(axis=-1) == 1))
 
 
@@ -126,7 +137,7 @@ class TabularPolicy:
         bad = np.flatnonzero(np.abs(sums - 1.0) > 1e-8)
         if bad.size:
             raise ValueError(f"probabilities: row of state {bad[0]} sums to {sums[bad[0]]:.6g}, expected 1")
-        self._probabilities = _readonly(pi)
+        self._probabilities = readonly(pi)
         self._cumulative = np.cumsum(pi, axis=1)
         self._cumulative[:, -1] = 1.0
         self.rng = np.random.default_rng(seed)
@@ -139,7 +150,7 @@ class TabularPolicy:
         reward_matrix: NDArray[np.float64],
         terminal_mask: NDArray[np.bool_] | None = None,
         gamma: float = DEFAULT_GAMMA,
-        tol: float = 1e-6,
+        tol: float = GREEDY_TIE_TOL,
         seed: int | np.random.Generator | None = None,
     ) -> TabularPolicy:
         """The maximum-entropy optimal policy of a (learned) reward (thesis §5).
@@ -161,10 +172,13 @@ class TabularPolicy:
 
     @classmethod
     def from_q_values(
-        cls, q_values: NDArray[np.float64], tol: float = 1e-6, seed: int | np.random.Generator | None = None
+        cls,
+        q_values: NDArray[np.float64],
+        tol: float = GREEDY_TIE_TOL,
+        seed: int | np.random.Generator | None = None,
     ) -> TabularPolicy:
-        """Uniform over the actions within ``tol`` of ``max_a Q(s, a)`` for a ``(S, A)`` table."""
-        return cls(max_entropy_optimal_policy(check_table("q_values", q_values), tol), seed=seed)
+        """Greedy in a ``(S, A)`` table of Q-values: uniform over the actions within ``tol`` of the max."""
+        return cls(greedy_policy(check_table("q_values", q_values), tol), seed=seed)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -180,25 +194,27 @@ class TabularPolicy:
     def n_actions(self) -> int:
         return int(self._probabilities.shape[1])
 
-    def greedy_actions(self) -> NDArray[np.int64]:
-        """``(S,)``: the action :meth:`predict` returns with ``deterministic=True`` in each state."""
-        return np.argmax(self._probabilities, axis=1)
+    def deterministic_actions(self) -> NDArray[np.int64]:
+        """``(S,)``: the action :meth:`predict` returns with ``deterministic=True`` in each state (the most
+        probable one, first index on ties)."""
+        actions: NDArray[np.int64] = np.argmax(self._probabilities, axis=1)
+        return actions
 
     # ------------------------------------------------------------------ SB3 contract
     def predict(
         self,
         observation: Any,
-        state: tuple[NDArray, ...] | None = None,
-        episode_start: NDArray | None = None,
+        state: tuple[NDArray[Any], ...] | None = None,
+        episode_start: NDArray[Any] | None = None,
         deterministic: bool = False,
-    ) -> tuple[NDArray[np.int64], tuple[NDArray, ...] | None]:
+    ) -> tuple[NDArray[np.int64], tuple[NDArray[Any], ...] | None]:
         """Actions for observations, SB3-style.
 
         Args:
             observation: state index/indices or one-hot rows (see the module docstring).
             state: recurrent state; unused and returned as is.
             episode_start: unused (no recurrent state).
-            deterministic: take :meth:`greedy_actions` instead of sampling from the probabilities.
+            deterministic: take :meth:`deterministic_actions` instead of sampling from the probabilities.
 
         Returns:
             ``(actions, state)``: ``actions`` is a 0-d int64 array for a single observation, ``(n,)``
@@ -207,7 +223,7 @@ class TabularPolicy:
         del episode_start
         states, vectorized = observation_to_states(observation, self.n_states)
         if deterministic:
-            actions = self.greedy_actions()[states]
+            actions = self.deterministic_actions()[states]
         else:
             # The first action whose cumulative probability exceeds u ∈ [0, 1): never one of
             # probability 0, even for u = 0.
@@ -222,13 +238,69 @@ class TabularPolicy:
     def __repr__(self) -> str:
         return f"{type(self).__name__}(n_states={self.n_states}, n_actions={self.n_actions})"
 
+    # ------------------------------------------------------------------ persistence
+    def _saved(self) -> tuple[dict[str, Any], dict[str, NDArray[np.float64]]]:
+        return {}, {"probabilities": self._probabilities}
+
+    def save(self, path: str | Path) -> None:
+        """Write the folder ``path`` (``config.json`` + ``arrays.npz``); the sampling generator is not saved."""
+        extra, arrays = self._saved()
+        config = {
+            "class": type(self).__name__,
+            "format_version": POLICY_FORMAT_VERSION,
+            "n_states": self.n_states,
+            "n_actions": self.n_actions,
+            **extra,
+        }
+        with atomic_folder(path) as folder:
+            write_folder(folder, config, arrays)
+
+    @classmethod
+    def load(cls, path: str | Path, seed: int | np.random.Generator | None = None) -> TabularPolicy:
+        """Read a folder written by :meth:`save` (``TabularPolicy.load`` also reads a saved
+        :class:`GreedyAdvantagePolicy`).
+
+        Raises:
+            ValueError: a missing, corrupt or inconsistent file, or a policy of another class.
+        """
+        kinds = [c.__name__ for c in (cls, *_subclasses(cls))]
+        config = read_config(path, kinds, POLICY_FORMAT_VERSION)
+        target = next(c for c in (cls, *_subclasses(cls)) if c.__name__ == config["class"])
+        shape = (config.get("n_states"), config.get("n_actions"))
+        try:
+            return target._from_saved(path, config, shape, seed)
+        except ValueError as e:
+            if str(e).startswith(str(path)):
+                raise
+            raise ValueError(f"{path}: {e}") from None
+
+    @classmethod
+    def _from_saved(
+        cls,
+        path: str | Path,
+        config: dict[str, Any],
+        shape: tuple[Any, Any],
+        seed: int | np.random.Generator | None,
+    ) -> TabularPolicy:
+        pi = read_arrays(path, ["probabilities"])["probabilities"]
+        if pi.shape != shape:
+            raise ValueError(f"{path}: probabilities of shape {pi.shape}, the config says {shape}")
+        return cls(pi, seed=seed)
+
+
+def _subclasses(cls: type[TabularPolicy]) -> list[type[TabularPolicy]]:
+    out: list[type[TabularPolicy]] = []
+    for sub in cls.__subclasses__():
+        out += [sub, *_subclasses(sub)]
+    return out
+
 
 class GreedyAdvantagePolicy(TabularPolicy):
-    """Greedy with respect to a learned optimal advantage: ``π(s) = argmax_a Â*(s, a)`` (thesis §7).
+    """Greedy Â* (thesis §7): greedy with respect to a learned optimal advantage.
 
-    Stochastic ``predict`` picks uniformly among the actions within ``tol`` of the maximum (the
-    maximum-entropy reading of greedy, as in the thesis' evaluation); ``deterministic=True`` takes
-    ``argmax`` (first index on exact ties). No environment samples are used.
+    The probabilities are :func:`rlhf.planning.greedy_policy` of ``Â*``: uniform over the actions
+    within ``tol`` of ``max_a Â*(s, a)``; ``deterministic=True`` takes ``argmax_a Â*`` (first index on
+    exact ties). No environment samples are used.
 
     Args:
         advantage: ``(S, A)`` learned ``Â*``.
@@ -237,13 +309,16 @@ class GreedyAdvantagePolicy(TabularPolicy):
     """
 
     def __init__(
-        self, advantage: NDArray[np.float64], tol: float = 1e-6, seed: int | np.random.Generator | None = None
+        self,
+        advantage: NDArray[np.float64],
+        tol: float = GREEDY_TIE_TOL,
+        seed: int | np.random.Generator | None = None,
     ) -> None:
         adv = check_table("advantage", advantage)
         if not tol >= 0:
             raise ValueError(f"tol: expected a non-negative tie tolerance, got {tol}")
-        super().__init__(max_entropy_optimal_policy(adv, tol), seed=seed)
-        self._advantage = _readonly(adv)
+        super().__init__(greedy_policy(adv, tol), seed=seed)
+        self._advantage = readonly(adv)
         self.tol = float(tol)
 
     @property
@@ -251,19 +326,38 @@ class GreedyAdvantagePolicy(TabularPolicy):
         """``(S, A)`` the advantage table the policy is greedy on (read-only)."""
         return self._advantage
 
-    def greedy_actions(self) -> NDArray[np.int64]:
-        return np.argmax(self._advantage, axis=1)
+    def deterministic_actions(self) -> NDArray[np.int64]:
+        actions: NDArray[np.int64] = np.argmax(self._advantage, axis=1)
+        return actions
+
+    def _saved(self) -> tuple[dict[str, Any], dict[str, NDArray[np.float64]]]:
+        return {"tol": self.tol}, {"advantage": self._advantage}
+
+    @classmethod
+    def _from_saved(
+        cls,
+        path: str | Path,
+        config: dict[str, Any],
+        shape: tuple[Any, Any],
+        seed: int | np.random.Generator | None,
+    ) -> TabularPolicy:
+        adv = read_arrays(path, ["advantage"])["advantage"]
+        if adv.shape != shape:
+            raise ValueError(f"{path}: advantage of shape {adv.shape}, the config says {shape}")
+        tol = config.get("tol")
+        if not isinstance(tol, (int, float)) or isinstance(tol, bool):
+            raise ValueError(f"{path}: config tol {tol!r} is not a number")
+        return cls(adv, float(tol), seed=seed)
 
 
 def policy_from_reward(
-    mdp: object,
+    mdp: TabularMDP | MDPArrays,
     reward_matrix: NDArray[np.float64],
     gamma: float = DEFAULT_GAMMA,
-    tol: float = 1e-6,
+    tol: float = GREEDY_TIE_TOL,
     seed: int | np.random.Generator | None = None,
 ) -> TabularPolicy:
-    """:meth:`TabularPolicy.from_reward` on any object with ``transition_matrix`` (or
-    ``transition_sparse``) and ``terminal_mask`` (e.g. a :class:`rlhf.types.TabularMDP`).
+    """:meth:`TabularPolicy.from_reward` on the dynamics of any :class:`rlhf.types.TabularMDP`.
 
     Args:
         mdp: the dynamics.
@@ -272,13 +366,11 @@ def policy_from_reward(
         tol: tie tolerance.
         seed: sampling seed.
     """
-    p = getattr(mdp, "transition_sparse", None)
-    if p is None:
-        p = mdp.transition_matrix  # type: ignore[attr-defined]
-    return TabularPolicy.from_reward(p, reward_matrix, mdp.terminal_mask, gamma, tol, seed)  # type: ignore[attr-defined]
+    arrays = as_tabular_mdp(mdp)
+    return TabularPolicy.from_reward(arrays.transition, reward_matrix, arrays.terminal_mask, gamma, tol, seed)
 
 
-def check_table(name: str, table: NDArray) -> NDArray[np.float64]:
+def check_table(name: str, table: NDArray[Any]) -> NDArray[np.float64]:
     """``table`` as a new finite, non-empty ``(S, A)`` float64 array (a copy: the caller may freeze it).
 
     Raises:

@@ -17,18 +17,22 @@ It looks like an SB3 algorithm where that helps: ``learn(total_timesteps, callba
 (``_on_step`` returning ``False`` stops training; ``self.locals`` carries ``obs``, ``action``,
 ``reward``, ``info``, ...); ``logger`` is SB3's (stdout, CSV, TensorBoard: ``rollout/ep_rew_mean``,
 ``rollout/ep_len_mean``, ``rollout/exploration_rate``, ``train/td_error_mean``, ``time/fps``, ...);
-``predict`` meets SB3's policy contract so ``evaluate_policy`` runs on it; ``save``/``load`` use one
-``.npz`` file (``q_table`` plus the JSON config as a string), written atomically.
+``predict`` meets SB3's policy contract so ``evaluate_policy`` runs on it; ``save``/``load`` use the
+folder format of :mod:`rlhf.persistence` (``config.json`` + ``arrays.npz`` with ``q_table``). Episodes
+on a learned reward (:class:`rlhf.wrappers.LearnedRewardWrapper`) also log their true return,
+``rollout/ep_true_rew_mean``, from ``info["original_reward"]``.
+
+It steps one :class:`gymnasium.Env` (tabular Q-learning is sequential); a vectorised env is refused
+with a ``TypeError``.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from collections import deque
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -36,14 +40,29 @@ from numpy.typing import NDArray
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.utils import configure_logger
+from stable_baselines3.common.vec_env import VecEnv
 
-from rlhf.io import write_npz
-from rlhf.planning import max_entropy_optimal_policy
-from rlhf.policies import observation_to_states
+from rlhf.persistence import atomic_folder, read_arrays, read_config, write_folder
+from rlhf.planning import GREEDY_TIE_TOL, greedy_policy
+from rlhf.policies import TabularPolicy, observation_to_states
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.base_class import BaseAlgorithm
 
 __all__ = ["QLearning"]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+
+_CONSTRUCTOR = (
+    "learning_rate",
+    "gamma",
+    "exploration_initial_eps",
+    "exploration_decay",
+    "exploration_final_eps",
+    "max_episode_steps",
+    "seed",
+    "log_interval",
+)
 
 
 class QLearning:
@@ -72,6 +91,7 @@ class QLearning:
 
     Raises:
         ValueError: on out-of-range hyper-parameters or non-``Discrete`` spaces.
+        TypeError: ``env`` is a vectorised env or not a ``gymnasium.Env``.
     """
 
     def __init__(
@@ -111,7 +131,8 @@ class QLearning:
             raise ValueError(f"log_interval: expected a positive number of episodes, got {log_interval}")
         if isinstance(env, str):
             env = gym.make(env)
-        self.env: gym.Env | None = env
+        _check_single_env(env)
+        self.env: gym.Env[Any, Any] | None = env
         if env is not None:
             n_states, n_actions = _spaces(env)
         if n_states is None or n_actions is None:
@@ -143,6 +164,7 @@ class QLearning:
             self.set_logger(logger)
         self.ep_info_buffer: deque[dict[str, float]] = deque(maxlen=100)
         self._td_errors: list[float] = []
+        self._has_original = False
         self._ep_return = 0.0
         self._ep_original = 0.0
         self._ep_len = 0
@@ -162,12 +184,18 @@ class QLearning:
         self._logger = logger
         self._custom_logger = True
 
-    def get_env(self) -> gym.Env | None:
+    @property
+    def n_episodes(self) -> int:
+        """Episodes finished since the step count was last reset."""
+        return self._episode_num
+
+    def get_env(self) -> gym.Env[Any, Any] | None:
         """The training env (what SB3 callbacks read as ``training_env``)."""
         return self.env
 
-    def set_env(self, env: gym.Env) -> None:
+    def set_env(self, env: gym.Env[Any, Any]) -> None:
         """Continue training on another env with the same spaces."""
+        _check_single_env(env)
         if _spaces(env) != (self.n_states, self.n_actions):
             raise ValueError(
                 f"env: spaces {_spaces(env)} do not match the model's {(self.n_states, self.n_actions)}"
@@ -176,21 +204,26 @@ class QLearning:
         self._last_obs = None
 
     def _setup_callback(self, callback: Any, progress_bar: bool, total: int) -> BaseCallback:
+        cb: BaseCallback
         if isinstance(callback, list):
-            callback = CallbackList(callback)
+            cb = CallbackList(callback)
         elif callback is None:
-            callback = CallbackList([])
+            cb = CallbackList([])
         elif not isinstance(callback, BaseCallback):
-            callback = ConvertCallback(callback)
+            cb = ConvertCallback(callback)
+        else:
+            cb = callback
         if progress_bar:
             from rlhf.callbacks import TqdmCallback
 
-            callback = CallbackList([callback, TqdmCallback(total=total, desc="Q-learning")])
-        callback.init_callback(self)  # type: ignore[arg-type]
-        return callback
+            cb = CallbackList([cb, TqdmCallback(total=total, desc="Q-learning")])
+        # SB3 callbacks read num_timesteps, logger and get_env() from their model: duck-typed here.
+        cb.init_callback(cast("BaseAlgorithm", self))
+        return cb
 
     # ------------------------------------------------------------------ acting
-    def _greedy(self, s: int) -> int:
+    def _best_action(self, s: int) -> int:
+        """``argmax_a Q(s, a)``, exact ties broken uniformly at random (the learner's generator)."""
         row = self.q_table[s]
         best = np.flatnonzero(row == row.max())
         if best.size == 1:
@@ -200,7 +233,7 @@ class QLearning:
     def _act(self, s: int) -> int:
         if self.exploration_rate > 0.0 and self._rng.random() < self.exploration_rate:
             return int(self._rng.integers(self.n_actions))
-        return self._greedy(s)
+        return self._best_action(s)
 
     def _reset_env(self) -> int:
         assert self.env is not None
@@ -272,60 +305,76 @@ class QLearning:
         callback.on_training_start(locals(), globals())
         callback.on_rollout_start()
 
-        env, q = self.env, self.q_table
-        alpha, gamma = self.learning_rate, self.gamma
-        decay, final_eps = self.exploration_decay, self.exploration_final_eps
-        cap = self.max_episode_steps
         if self._last_obs is None:
             self._last_obs = self._reset_env()
             self._ep_return = self._ep_original = 0.0
             self._ep_len = 0
         state = self._last_obs
-        has_original = False
-        continue_training = True
+        self._has_original = False
         while self.num_timesteps < target:
-            action = self._act(state)
-            obs, reward, terminated, truncated, info = env.step(action)
-            next_state = self._state_of(obs)
-            reward = float(reward)
-            if terminated:
-                td_target = reward
-            else:
-                td_target = reward + gamma * q[next_state].max()
-            td_error = td_target - q[state, action]
-            q[state, action] += alpha * td_error
-            self._td_errors.append(abs(td_error))
-            self.num_timesteps += 1
-            self._ep_return += reward
-            self._ep_len += 1
-            if "original_reward" in info:
-                has_original = True
-                self._ep_original += float(info["original_reward"])
-            self.exploration_rate = max(final_eps, self.exploration_rate * decay)
-            done = bool(terminated or truncated or (cap is not None and self._ep_len >= cap))
-            callback.update_locals(locals())
-            if not callback.on_step():
-                continue_training = False
-            if done:
-                episode = {"r": self._ep_return, "l": self._ep_len}
-                if has_original:
-                    episode["original_r"] = self._ep_original
-                self.ep_info_buffer.append(episode)
-                self._episode_num += 1
-                if self._episode_num % interval == 0:
-                    self._dump_logs()
-                state = self._reset_env()
-                self._ep_return = self._ep_original = 0.0
-                self._ep_len = 0
-            else:
-                state = next_state
-            self._last_obs = state
-            if not continue_training:
+            state, keep_going = self._step(state, callback, interval)
+            if not keep_going:
                 break
         callback.on_rollout_end()
         self._dump_logs()
         callback.on_training_end()
         return self
+
+    def _step(self, state: int, callback: BaseCallback, interval: int) -> tuple[int, bool]:
+        """One env step, its TD update and the episode bookkeeping; returns ``(state, keep going)``."""
+        assert self.env is not None
+        q = self.q_table
+        action = self._act(state)
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        next_state = self._state_of(obs)
+        reward = float(reward)
+        td_target = reward if terminated else reward + self.gamma * q[next_state].max()
+        td_error = td_target - q[state, action]
+        q[state, action] += self.learning_rate * td_error
+        self._td_errors.append(abs(td_error))
+        self.num_timesteps += 1
+        self._ep_return += reward
+        self._ep_len += 1
+        if "original_reward" in info:
+            self._has_original = True
+            self._ep_original += float(info["original_reward"])
+        self.exploration_rate = max(
+            self.exploration_final_eps, self.exploration_rate * self.exploration_decay
+        )
+        cap = self.max_episode_steps
+        done = bool(terminated or truncated or (cap is not None and self._ep_len >= cap))
+        callback.update_locals(
+            {
+                "self": self,
+                "state": state,
+                "action": action,
+                "obs": obs,
+                "reward": reward,
+                "terminated": terminated,
+                "truncated": truncated,
+                "info": info,
+                "done": done,
+                "infos": [info],
+                "dones": np.array([done]),
+            }
+        )
+        keep_going = bool(callback.on_step())
+        if done:
+            self._end_episode(interval)
+            next_state = self._reset_env()
+        self._last_obs = next_state
+        return next_state, keep_going
+
+    def _end_episode(self, interval: int) -> None:
+        episode: dict[str, float] = {"r": self._ep_return, "l": self._ep_len}
+        if self._has_original:
+            episode["true_r"] = self._ep_original
+        self.ep_info_buffer.append(episode)
+        self._episode_num += 1
+        if self._episode_num % interval == 0:
+            self._dump_logs()
+        self._ep_return = self._ep_original = 0.0
+        self._ep_len = 0
 
     def _dump_logs(self) -> None:
         logger = self.logger
@@ -334,9 +383,9 @@ class QLearning:
         if self.ep_info_buffer:
             logger.record("rollout/ep_rew_mean", float(np.mean([e["r"] for e in self.ep_info_buffer])))
             logger.record("rollout/ep_len_mean", float(np.mean([e["l"] for e in self.ep_info_buffer])))
-            original = [e["original_r"] for e in self.ep_info_buffer if "original_r" in e]
-            if original:
-                logger.record("rollout/ep_original_rew_mean", float(np.mean(original)))
+            true = [e["true_r"] for e in self.ep_info_buffer if "true_r" in e]
+            if true:
+                logger.record("rollout/ep_true_rew_mean", float(np.mean(true)))
         logger.record("rollout/exploration_rate", self.exploration_rate)
         if self._td_errors:
             logger.record("train/td_error_mean", float(np.mean(self._td_errors)))
@@ -347,19 +396,20 @@ class QLearning:
         logger.dump(step=self.num_timesteps)
 
     # ------------------------------------------------------------------ policy
-    def greedy_policy(self, tol: float = 1e-6) -> NDArray[np.float64]:
-        """``(S, A)``: uniform over the actions within ``tol`` of ``max_a Q(s, a)`` (max-entropy greedy)."""
+    def greedy_policy(self, tol: float = GREEDY_TIE_TOL) -> TabularPolicy:
+        """Greedy in Q (:func:`rlhf.planning.greedy_policy`): uniform over the actions within ``tol`` of
+        ``max_a Q(s, a)``; unvisited states (all 0) are uniform. ``.probabilities`` is the table."""
         if not tol >= 0:
             raise ValueError(f"tol: expected a non-negative tie tolerance, got {tol}")
-        return max_entropy_optimal_policy(self.q_table, tol)
+        return TabularPolicy(greedy_policy(self.q_table, tol))
 
     def predict(
         self,
         observation: Any,
-        state: tuple[NDArray, ...] | None = None,
-        episode_start: NDArray | None = None,
+        state: tuple[NDArray[Any], ...] | None = None,
+        episode_start: NDArray[Any] | None = None,
         deterministic: bool = False,
-    ) -> tuple[NDArray[np.int64], tuple[NDArray, ...] | None]:
+    ) -> tuple[NDArray[np.int64], tuple[NDArray[Any], ...] | None]:
         """SB3's policy contract (see :mod:`rlhf.policies` for the accepted observations).
 
         ``deterministic=True``: ``argmax_a Q`` (first index on ties), a fixed function of the state.
@@ -382,84 +432,55 @@ class QLearning:
             "class": type(self).__name__,
             "n_states": self.n_states,
             "n_actions": self.n_actions,
-            "learning_rate": self.learning_rate,
-            "gamma": self.gamma,
-            "exploration_initial_eps": self.exploration_initial_eps,
-            "exploration_decay": self.exploration_decay,
-            "exploration_final_eps": self.exploration_final_eps,
-            "max_episode_steps": self.max_episode_steps,
-            "seed": self.seed,
-            "log_interval": self.log_interval,
+            **{k: getattr(self, k) for k in _CONSTRUCTOR},
             "num_timesteps": self.num_timesteps,
             "exploration_rate": self.exploration_rate,
             "episodes": self._episode_num,
         }
 
     def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write ``q_table`` and the JSON config to one ``.npz`` file, atomically.
-
-        Args:
-            path: target file; ``.npz`` is appended if missing.
+        """Write the folder ``path`` (``config.json`` + ``arrays.npz`` with ``q_table``), atomically.
 
         Returns:
-            The path written.
+            The folder written.
         """
         path = Path(path)
-        if path.suffix != ".npz":
-            path = path.with_name(path.name + ".npz")
-        write_npz(path, q_table=self.q_table, config=np.array(json.dumps(self._config())))
+        with atomic_folder(path) as folder:
+            write_folder(folder, self._config(), {"q_table": self.q_table})
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str], env: gym.Env | str | None = None, **kwargs: Any) -> QLearning:
+    def load(
+        cls, path: str | os.PathLike[str], env: gym.Env[Any, Any] | str | None = None, **kwargs: Any
+    ) -> QLearning:
         """Load a model written by :meth:`save` (no pickles).
 
         Args:
-            path: the ``.npz`` file.
+            path: the folder.
             env: env to continue training on (optional; ``predict`` works without one).
             **kwargs: override constructor arguments (e.g. ``tensorboard_log``, ``verbose``).
 
         Raises:
-            ValueError: if the file is not a saved Q-learning model or the env's spaces do not match.
+            ValueError: if the folder is not a saved Q-learning model or the env's spaces do not match.
         """
         path = Path(path)
-        with np.load(path, allow_pickle=False) as data:
-            if "q_table" not in data or "config" not in data:
-                raise ValueError(f"{path}: not a QLearning file (expected arrays 'q_table' and 'config')")
-            q_table = np.array(data["q_table"], dtype=np.float64)
-            try:
-                config = json.loads(str(data["config"]))
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{path}: the 'config' array is not JSON ({e})") from None
-        if not isinstance(config, dict):
-            raise ValueError(f"{path}: the 'config' array is not a JSON object")
-        if config.get("format_version") != FORMAT_VERSION or config.get("class") != cls.__name__:
-            raise ValueError(
-                f"{path}: expected a {cls.__name__} file of format_version {FORMAT_VERSION}, got "
-                f"{config.get('class')!r} version {config.get('format_version')!r}"
-            )
-        constructor = (
-            "learning_rate",
-            "gamma",
-            "exploration_initial_eps",
-            "exploration_decay",
-            "exploration_final_eps",
-            "max_episode_steps",
-            "seed",
-            "log_interval",
-        )
+        config = read_config(path, cls.__name__, FORMAT_VERSION)
+        q_table = np.array(read_arrays(path, ["q_table"])["q_table"], dtype=np.float64)
         missing = [
             k
-            for k in ("n_states", "n_actions", "num_timesteps", "exploration_rate", "episodes", *constructor)
+            for k in ("n_states", "n_actions", "num_timesteps", "exploration_rate", "episodes", *_CONSTRUCTOR)
             if k not in config
         ]
         if missing:
             raise ValueError(f"{path}: the config lacks {', '.join(missing)}")
         if q_table.shape != (config["n_states"], config["n_actions"]):
             raise ValueError(f"{path}: q_table shape {q_table.shape} does not match the config")
-        params = {k: config[k] for k in constructor}
+        params = {k: config[k] for k in _CONSTRUCTOR}
         params.update(kwargs)
-        model = cls(env, n_states=config["n_states"], n_actions=config["n_actions"], **params)
+        try:
+            model = cls(env, n_states=config["n_states"], n_actions=config["n_actions"], **params)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{path}: {e}") from None
         if (model.n_states, model.n_actions) != q_table.shape:
             raise ValueError(
                 f"env: spaces {(model.n_states, model.n_actions)} do not match the saved {q_table.shape}"
@@ -469,6 +490,16 @@ class QLearning:
         model.exploration_rate = float(config["exploration_rate"])
         model._episode_num = int(config["episodes"])
         return model
+
+
+def _check_single_env(env: Any) -> None:
+    if isinstance(env, VecEnv):
+        raise TypeError(
+            f"env: QLearning steps a single gymnasium.Env, got a vectorised {type(env).__name__}; pass one env "
+            "(e.g. gym.make(env_id)), not a VecEnv"
+        )
+    if env is not None and not isinstance(env, gym.Env):
+        raise TypeError(f"env: expected a gymnasium.Env or an env id, got {type(env).__name__}")
 
 
 def _spaces(env: gym.Env) -> tuple[int, int]:

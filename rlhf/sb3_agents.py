@@ -3,8 +3,16 @@
 :func:`make_learned_reward_vec_env` builds a vectorised env whose reward is a learned one
 (:class:`rlhf.wrappers.LearnedRewardWrapper` inside SB3's ``Monitor``, so ``rollout/ep_rew_mean`` is
 the return under the *learned* reward, the one the agent optimises); :func:`train_sb3` trains DQN or
-PPO on it with :class:`rlhf.callbacks.PolicyEvaluationCallback`, which scores the greedy policy under
-the **true** reward. ``Discrete`` observations are one-hot encoded by SB3's ``MlpPolicy`` itself.
+PPO on it and returns the model, logging ``rollout/ep_true_rew_mean`` (the true return of the training
+episodes, :class:`rlhf.callbacks.TrueRewardCallback`) beside it. For a learning curve under the true
+reward, pass a :class:`rlhf.callbacks.PolicyEvaluationCallback` in ``callbacks`` and read its
+``curve`` afterwards::
+
+    curve = PolicyEvaluationCallback(PolicyEvaluator.from_mdp(mdp), eval_freq=2000)
+    model = train_sb3("ppo", "delivery_env/Delivery-v0", 60_000, reward=LinearFeatureReward(w), callbacks=[curve])
+    steps, scaled = curve.curve
+
+``Discrete`` observations are one-hot encoded by SB3's ``MlpPolicy`` itself.
 
 Default hyper-parameters (:data:`PPO_DEFAULTS`, :data:`DQN_DEFAULTS`) were chosen for ~100-state
 gridworlds such as ``delivery_env/Delivery-v0`` on a CPU: with the true reward, PPO (8 envs) reached
@@ -18,9 +26,7 @@ import os
 from typing import Any, Callable, Literal
 
 import gymnasium as gym
-import numpy as np
 import torch
-from numpy.typing import NDArray
 from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
@@ -28,9 +34,8 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecEnv
 
-from rlhf.callbacks import PolicyEvaluationCallback, TqdmCallback
-from rlhf.planning import PolicyEvaluator
-from rlhf.wrappers import LearnedRewardWrapper, RewardMode
+from rlhf.callbacks import TqdmCallback, TrueRewardCallback
+from rlhf.wrappers import LearnedReward, LearnedRewardWrapper
 
 __all__ = [
     "DQN_DEFAULTS",
@@ -76,11 +81,9 @@ _ALGORITHMS: dict[str, tuple[type[BaseAlgorithm], dict[str, Any]]] = {
 
 
 def make_learned_reward_vec_env(
-    env: str | Callable[[], gym.Env],
-    mode: RewardMode | None,
+    env: str | Callable[[], gym.Env[Any, Any]],
+    reward: LearnedReward | None = None,
     *,
-    weights: NDArray[np.float64] | None = None,
-    table: NDArray[np.float64] | None = None,
     n_envs: int = 1,
     seed: int | None = None,
 ) -> VecEnv:
@@ -88,29 +91,24 @@ def make_learned_reward_vec_env(
 
     Args:
         env: a registered env id (``"delivery_env/Delivery-v0"``) or a factory returning a fresh env.
-        mode: the :class:`~rlhf.wrappers.LearnedRewardWrapper` mode, or None for the env's own reward.
-        weights: ``(K,)`` for ``"linear_reward"``.
-        table: ``(S, A)`` for the tabular modes.
+        reward: a :class:`~rlhf.wrappers.RewardTable` or :class:`~rlhf.wrappers.LinearFeatureReward`,
+            or None for the env's own reward.
         n_envs: number of parallel copies.
         seed: seeds copy ``i`` with ``seed + i`` (SB3's ``make_vec_env``).
 
     Raises:
-        ValueError: as :class:`~rlhf.wrappers.LearnedRewardWrapper`, if ``n_envs < 1``, or if ``weights``
-            or ``table`` is given without a ``mode``.
+        ValueError: as :class:`~rlhf.wrappers.LearnedRewardWrapper`, or if ``n_envs < 1``.
     """
     if n_envs < 1:
         raise ValueError(f"n_envs: expected at least 1, got {n_envs}")
-    if mode is None and (weights is not None or table is not None):
-        # Otherwise the agent would silently train on the env's own (true) reward.
-        raise ValueError("mode: weights/table given but mode is None; name the LearnedRewardWrapper mode")
-    if mode is not None:
+    if reward is not None:
         # Fail here, with a clear message, rather than inside a worker.
         probe = gym.make(env) if isinstance(env, str) else env()
-        LearnedRewardWrapper(probe, mode, weights=weights, table=table)
+        LearnedRewardWrapper(probe, reward)
         probe.close()
 
-    def wrap(e: gym.Env) -> gym.Env:
-        return e if mode is None else LearnedRewardWrapper(e, mode, weights=weights, table=table)
+    def wrap(e: gym.Env[Any, Any]) -> gym.Env[Any, Any]:
+        return e if reward is None else LearnedRewardWrapper(e, reward)
 
     # make_vec_env puts Monitor directly on the env, so wrap *before* it: Monitor then sees the
     # learned reward (the one optimised), while info["original_reward"] keeps the env's.
@@ -120,40 +118,36 @@ def make_learned_reward_vec_env(
 
 def train_sb3(
     algorithm: SB3Algorithm,
-    env: str | Callable[[], gym.Env],
-    evaluator: PolicyEvaluator,
+    env: str | Callable[[], gym.Env[Any, Any]],
     total_timesteps: int,
     *,
-    mode: RewardMode | None = None,
-    weights: NDArray[np.float64] | None = None,
-    table: NDArray[np.float64] | None = None,
-    eval_freq: int = 2_000,
+    reward: LearnedReward | None = None,
+    callbacks: list[BaseCallback] | None = None,
     seed: int | None = None,
     tensorboard_log: str | os.PathLike[str] | None = None,
     tb_log_name: str | None = None,
     progress_bar: bool = False,
-    callbacks: list[BaseCallback] | None = None,
     logger: Logger | None = None,
     torch_threads: int | None = 1,
     verbose: int = 0,
     **overrides: Any,
-) -> tuple[BaseAlgorithm, PolicyEvaluationCallback]:
-    """Train SB3 DQN or PPO on a learned reward and record its true-reward learning curve.
+) -> BaseAlgorithm:
+    """Train SB3 DQN or PPO on a learned reward; return the model.
+
+    Every run logs ``rollout/ep_true_rew_mean`` (true return of the training episodes) next to SB3's
+    ``rollout/ep_rew_mean`` (learned reward). For a learning curve under the true reward pass a
+    :class:`rlhf.callbacks.PolicyEvaluationCallback` in ``callbacks`` (see the module docstring).
 
     Args:
         algorithm: ``"dqn"`` or ``"ppo"``.
         env: env id or factory (``Discrete`` observations and actions).
-        evaluator: scores greedy policies under the true reward.
         total_timesteps: env steps (summed over the vectorised copies).
-        mode: learned-reward mode (None: the env's own reward).
-        weights: ``(K,)`` for ``"linear_reward"``.
-        table: ``(S, A)`` for the tabular modes.
-        eval_freq: env steps between evaluations.
+        reward: the learned reward (None: the env's own).
+        callbacks: extra SB3 callbacks (e.g. a ``PolicyEvaluationCallback``).
         seed: seeds SB3 (its global ``random``/``numpy``/``torch`` seeding) and the envs.
         tensorboard_log: TensorBoard folder (run subfolder ``<tb_log_name>_1``).
         tb_log_name: TensorBoard run name (default: the algorithm's name).
         progress_bar: show a tqdm bar.
-        callbacks: extra SB3 callbacks.
         logger: an SB3 logger to use instead of one configured from ``tensorboard_log`` (e.g.
             ``configure(folder, ["tensorboard", "csv"])``).
         torch_threads: torch intra-op threads while training, restored afterwards (1 is fastest for
@@ -161,9 +155,6 @@ def train_sb3(
         verbose: SB3 verbosity.
         **overrides: hyper-parameters replacing :data:`PPO_DEFAULTS` / :data:`DQN_DEFAULTS`
             (``n_envs`` included).
-
-    Returns:
-        ``(model, evaluation_callback)``; ``evaluation_callback.curve`` is the learning curve.
 
     Raises:
         ValueError: on an unknown algorithm or a bad budget.
@@ -177,7 +168,7 @@ def train_sb3(
     cls, defaults = _ALGORITHMS[algorithm]
     params = {**defaults, **overrides}
     n_envs = int(params.pop("n_envs", 1))
-    vec_env = make_learned_reward_vec_env(env, mode, weights=weights, table=table, n_envs=n_envs, seed=seed)
+    vec_env = make_learned_reward_vec_env(env, reward, n_envs=n_envs, seed=seed)
     model = cls(
         "MlpPolicy",
         vec_env,
@@ -189,8 +180,7 @@ def train_sb3(
     )
     if logger is not None:
         model.set_logger(logger)
-    evaluation = PolicyEvaluationCallback(evaluator, eval_freq=eval_freq)
-    all_callbacks: list[BaseCallback] = [evaluation, *(callbacks or [])]
+    all_callbacks: list[BaseCallback] = [TrueRewardCallback(), *(callbacks or [])]
     if progress_bar:
         all_callbacks.append(TqdmCallback(total=int(total_timesteps), desc=algorithm.upper()))
     threads = torch.get_num_threads()
@@ -203,4 +193,4 @@ def train_sb3(
     finally:
         torch.set_num_threads(threads)
         vec_env.close()
-    return model, evaluation
+    return model

@@ -8,7 +8,7 @@ worker process:
   (board codes + reward weights, :func:`delivery_env.generator.load_reference_mdp`);
 * ``{"source": "delivery", "name": "delivery_task"}`` — the thesis' 10 × 10 delivery task.
 
-Built MDPs and their :class:`~rlhf.planning.PolicyEvaluator` are cached per process (cells of one
+Built MDPs and their :class:`~rlhf.evaluation.PolicyEvaluator` are cached per process (cells of one
 worker often share an MDP).
 """
 
@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from delivery_env import DeliveryMDP, compile_board, delivery_task
-from rlhf.planning import PolicyEvaluator
+from rlhf.evaluation import PolicyEvaluator
 
 SHARED_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 """``../shared/data`` beside the repository (reference MDPs, human data)."""

@@ -60,16 +60,16 @@ import delivery_env  # noqa: F401  (registers the env ids)
 from delivery_env import delivery_task
 from delivery_env.mdp import DeliveryMDP
 from rlhf.callbacks import PolicyEvaluationCallback, area_above_curve
+from rlhf.evaluation import PolicyEvaluator
 from rlhf.experiments.runner import PhaseCache, RunInterrupted, run_folder
 from rlhf.io import write_json, write_npz
 from rlhf.labelers import make_synthetic_dataset
-from rlhf.learners import AdvantageLearner, PartialReturnLearner, RegretLearner
-from rlhf.planning import PolicyEvaluator
+from rlhf.learners import AdvantageLearner, ExactRegretLearner, PartialReturnLearner, RegretLearner
 from rlhf.plotting import BoardPanel, plot_board_heatmaps, plot_learning_curves
 from rlhf.policies import GreedyAdvantagePolicy, policy_from_reward
 from rlhf.qlearning import QLearning
 from rlhf.sb3_agents import train_sb3
-from rlhf.wrappers import LearnedRewardWrapper, shift_advantage
+from rlhf.wrappers import LearnedRewardWrapper, LinearFeatureReward, RewardTable, shift_advantage
 
 ENV_ID = "delivery_env/Delivery-v0"
 PHASES_VERSION = 1
@@ -300,7 +300,11 @@ def _run(args: Args, name: str, out: Path, cache: PhaseCache) -> int:
     with _Phase(timing, "learn_regret_reward", f"r̂ with the regret model ({args.regret_method})", cache):
         fitted = cache.run(
             "learn_regret_reward",
-            fit(RegretLearner, args.reward_steps, "learn_regret_reward", method=args.regret_method),
+            fit(
+                ExactRegretLearner if args.regret_method == "exact" else RegretLearner,
+                args.reward_steps,
+                "learn_regret_reward",
+            ),
         )
         regret_w, regret_r = fitted["weights"], fitted["reward_matrix"]
         learn_info["regret_reward"] = {
@@ -344,28 +348,28 @@ def _run(args: Args, name: str, out: Path, cache: PhaseCache) -> int:
     # ---------------------------------------------------------------- RL behaviours
     curves: dict[str, tuple[NDArray, NDArray]] = {}
     q_tables: dict[str, NDArray[np.float64]] = {}
-    rewards: dict[str, dict[str, Any]] = {
-        "true_reward": {},
-        "regret_reward": {"mode": "linear_reward", "weights": regret_w},
-        "advantage_as_reward": {"mode": "advantage", "table": advantage},
-        "shifted_advantage": {"mode": "shifted_advantage", "table": advantage},
-        "true_advantage": {"mode": "advantage", "table": np.asarray(evaluator.optimal.advantages)},
+    rewards: dict[str, LinearFeatureReward | RewardTable | None] = {
+        "true_reward": None,
+        "regret_reward": LinearFeatureReward(regret_w),
+        "advantage_as_reward": RewardTable(advantage),
+        "shifted_advantage": RewardTable(shift_advantage(advantage)),
+        "true_advantage": RewardTable(np.asarray(evaluator.optimal.advantages)),
     }
 
-    def q_learning(key: str, wrap: dict[str, Any]) -> Callable[[], dict[str, Any]]:
+    def q_learning(
+        key: str, reward: LinearFeatureReward | RewardTable | None
+    ) -> Callable[[], dict[str, Any]]:
         def phase() -> dict[str, Any]:
             _fresh(tb / key)
             env = gym.make(ENV_ID)
-            if wrap:
-                env = LearnedRewardWrapper(
-                    env, wrap["mode"], weights=wrap.get("weights"), table=wrap.get("table")
-                )
+            if reward is not None:
+                env = LearnedRewardWrapper(env, reward)
             model = QLearning(env, seed=args.seed)
             model.set_logger(_logger(tb / key))
             callback = PolicyEvaluationCallback(evaluator, eval_freq=args.eval_freq)
             model.learn(args.rl_steps, callback=callback, progress_bar=args.progress)
             env.close()
-            return {**_curve(callback, model.greedy_policy()), "q_table": model.q_table.copy()}
+            return {**_curve(callback, model.greedy_policy().probabilities), "q_table": model.q_table.copy()}
 
         return phase
 
@@ -439,14 +443,13 @@ def _run(args: Args, name: str, out: Path, cache: PhaseCache) -> int:
 
 
 def _train_sb3(args: Args, evaluator: PolicyEvaluator, weights: NDArray[np.float64], folder: Path):  # type: ignore[no-untyped-def]
-    model, callback = train_sb3(
+    callback = PolicyEvaluationCallback(evaluator, eval_freq=args.eval_freq)
+    model = train_sb3(
         args.sb3_algorithm,  # type: ignore[arg-type]
         ENV_ID,
-        evaluator,
         args.sb3_steps,
-        mode="linear_reward",
-        weights=weights,
-        eval_freq=args.eval_freq,
+        reward=LinearFeatureReward(weights),
+        callbacks=[callback],
         seed=args.seed,
         progress_bar=args.progress,
         logger=_logger(folder),

@@ -9,8 +9,9 @@ import pytest
 
 import train
 from delivery_env import compile_board, delivery_task
+from rlhf.evaluation import PolicyEvaluator
 from rlhf.experiments.advantage import max_advantage, score_advantage
-from rlhf.planning import PolicyEvaluator, value_iteration
+from rlhf.planning import value_iteration
 
 QUICK = ["absorbing", "--quick", "--backend", "serial", "--no-progress"]
 

@@ -12,8 +12,9 @@ from hypothesis import strategies as st
 import train
 from delivery_env import compile_board, delivery_task
 from delivery_env.generator import generate_random_board
+from rlhf.evaluation import PolicyEvaluator
 from rlhf.experiments.advantage import advantage_policies, max_advantage, same_greedy_actions, score_advantage
-from rlhf.planning import PolicyEvaluator, value_iteration
+from rlhf.planning import value_iteration
 from rlhf.wrappers import shift_advantage
 
 QUICK = ["advantage-vs-reward", "--quick", "--backend", "serial", "--no-progress"]

@@ -9,18 +9,20 @@ A learned optimal-advantage table ``Â* (S, A)`` can be used in three ways (SPEC
   state, so (Theorem 7.1, Corollary 7.1) ``V*_{r=shifted} = 0``, ``Q*_{r=shifted} = shifted`` and its
   optimal policy is exactly greedy Â*.
 
-Everything here works on arrays and a :class:`~rlhf.planning.PolicyEvaluator`; nothing imports the
+Everything here works on arrays and a :class:`~rlhf.evaluation.PolicyEvaluator`; nothing imports the
 delivery domain. The shift itself is :func:`rlhf.wrappers.shift_advantage`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from rlhf.planning import PolicyEvaluator, max_entropy_optimal_policy
+from rlhf.evaluation import PolicyEvaluator
+from rlhf.planning import max_entropy_optimal_policy
 from rlhf.wrappers import shift_advantage
 
 #: The three uses of a learned Â* compared in §7.3, as result keys.
@@ -37,7 +39,7 @@ __all__ = [
 ADVANTAGE_USES: tuple[str, ...] = ("greedy_advantage", "advantage_as_reward", "shifted_advantage_as_reward")
 
 
-def _check_table(table: NDArray, where: str = "advantage table") -> NDArray[np.float64]:
+def _check_table(table: NDArray[Any], where: str = "advantage table") -> NDArray[np.float64]:
     a = np.asarray(table, dtype=np.float64)
     if a.ndim != 2:
         raise ValueError(f"{where}: expected shape (S, A), got {a.shape}")
@@ -60,13 +62,14 @@ def max_advantage(table: NDArray[np.float64], states: NDArray[np.bool_] | None =
         ``(S,)``, or ``(n,)`` for the ``n`` selected states.
     """
     a = _check_table(table)
-    m = a.max(axis=1)
+    m: NDArray[np.float64] = a.max(axis=1)
     if states is None:
         return m
     mask = np.asarray(states, dtype=bool)
     if mask.shape != (a.shape[0],):
         raise ValueError(f"states: expected a boolean mask of shape ({a.shape[0]},), got {mask.shape}")
-    return m[mask]
+    picked: NDArray[np.float64] = m[mask]
+    return picked
 
 
 @dataclass(frozen=True)

@@ -4,25 +4,32 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
 from stable_baselines3 import DQN
 from stable_baselines3.common.logger import configure
 
-import delivery_env  # noqa: F401  (registers the env ids)
-from rlhf.callbacks import PolicyEvaluationCallback, area_above_curve, greedy_policy_table
-from rlhf.planning import PolicyEvaluator
+from rlhf.callbacks import (
+    PolicyEvaluationCallback,
+    TrueRewardCallback,
+    area_above_curve,
+    current_policy_table,
+)
+from rlhf.evaluation import PolicyEvaluator
 from rlhf.policies import GreedyAdvantagePolicy
 from rlhf.qlearning import QLearning
 from rlhf.sb3_agents import make_learned_reward_vec_env, train_sb3
-
-ENV_ID = "delivery_env/Delivery-v0"
+from rlhf.wrappers import LinearFeatureReward, RewardTable
 
 
 @pytest.fixture(scope="module")
-def mdp():
-    return gym.make(ENV_ID).unwrapped.mdp
+def mdp(mdps):
+    return mdps.grid_mdp()
+
+
+@pytest.fixture(scope="module")
+def make_env(mdps, mdp):
+    return lambda: mdps.TabularEnv(mdp, max_episode_steps=100)
 
 
 @pytest.fixture(scope="module")
@@ -68,8 +75,8 @@ class TestAreaAboveCurve:
             area_above_curve(curve, steps, clip)
 
 
-def test_callback_records_a_curve_for_q_learning(evaluator, tmp_path: Path) -> None:
-    model = QLearning(ENV_ID, seed=0)
+def test_callback_records_a_curve_for_q_learning(make_env, evaluator, tmp_path: Path) -> None:
+    model = QLearning(make_env(), seed=0)
     model.set_logger(configure(str(tmp_path), ["csv"]))
     callback = PolicyEvaluationCallback(evaluator, eval_freq=1000)
     model.learn(10_000, callback=callback)
@@ -78,6 +85,7 @@ def test_callback_records_a_curve_for_q_learning(evaluator, tmp_path: Path) -> N
     # Q = 0 at the start: the max-entropy greedy policy is uniform random, scaled return 0.
     assert scaled[0] == pytest.approx(0.0, abs=1e-12)
     assert scaled[-1] == pytest.approx(evaluator.scaled_return(model.greedy_policy()))
+    assert callback.policy_table().shape == (20, 4)
     assert scaled[-1] >= 0.9
     np.testing.assert_allclose(
         callback.average_returns,
@@ -85,11 +93,11 @@ def test_callback_records_a_curve_for_q_learning(evaluator, tmp_path: Path) -> N
     )
     assert callback.aac() == pytest.approx(area_above_curve(scaled, steps))
     csv = (tmp_path / "progress.csv").read_text()
-    assert "eval/scaled_return" in csv.splitlines()[0] and "eval/average_return" in csv.splitlines()[0]
+    assert "eval/scaled_return" in csv.splitlines()[0] and "eval/mean_reward" in csv.splitlines()[0]
 
 
-def test_continued_training_extends_the_curve(evaluator) -> None:
-    model = QLearning(ENV_ID, seed=0)
+def test_continued_training_extends_the_curve(make_env, evaluator) -> None:
+    model = QLearning(make_env(), seed=0)
     callback = PolicyEvaluationCallback(evaluator, eval_freq=500)
     model.learn(1000, callback=callback)
     model.learn(1000, callback=callback, reset_num_timesteps=False)
@@ -97,25 +105,25 @@ def test_continued_training_extends_the_curve(evaluator) -> None:
     assert np.isfinite(callback.aac())
 
 
-def test_greedy_policy_table_of_each_model_kind(evaluator) -> None:
+def test_current_policy_table_of_each_model_kind(make_env, evaluator) -> None:
     adv = evaluator.optimal.advantages
-    table = greedy_policy_table(GreedyAdvantagePolicy(adv), 100, 4)
+    table = current_policy_table(GreedyAdvantagePolicy(adv), 20, 4)
     np.testing.assert_allclose(table, evaluator.optimal_policy)
-    q = QLearning(ENV_ID, seed=0)
+    q = QLearning(make_env(), seed=0)
     q.q_table[:] = adv
-    np.testing.assert_allclose(greedy_policy_table(q, 100, 4), evaluator.optimal_policy)
+    np.testing.assert_allclose(current_policy_table(q, 20, 4), evaluator.optimal_policy)
 
 
-def test_sb3_dqn_on_learned_reward_runs_and_logs(mdp, evaluator, tmp_path: Path) -> None:
-    """SB3 DQN on the wrapped env (one-hot obs by SB3): the callback scores it and TensorBoard gets events."""
-    model, callback = train_sb3(
+def test_sb3_dqn_on_learned_reward_runs_and_logs(mdp, make_env, evaluator, tmp_path: Path) -> None:
+    """SB3 DQN on the wrapped env (one-hot obs by SB3): a PolicyEvaluationCallback passed in scores it,
+    TensorBoard gets events, and the true-reward rollout mean is logged beside SB3's."""
+    callback = PolicyEvaluationCallback(evaluator, eval_freq=200)
+    model = train_sb3(
         "dqn",
-        ENV_ID,
-        evaluator,
+        make_env,
         600,
-        mode="linear_reward",
-        weights=np.asarray(mdp.reward_weights) * 0.5,
-        eval_freq=200,
+        reward=LinearFeatureReward(np.asarray(mdp.reward_weights) * 0.5),
+        callbacks=[callback],
         seed=0,
         tensorboard_log=tmp_path / "tb",
         learning_starts=100,
@@ -123,33 +131,59 @@ def test_sb3_dqn_on_learned_reward_runs_and_logs(mdp, evaluator, tmp_path: Path)
     steps, scaled = callback.curve
     np.testing.assert_array_equal(steps, [0, 200, 400, 600])
     assert np.all(np.isfinite(scaled))
-    table = greedy_policy_table(model, 100, 4)
-    assert table.shape == (100, 4) and np.all(table.sum(axis=1) == 1)
+    table = current_policy_table(model, 20, 4)
+    assert table.shape == (20, 4) and np.all(table.sum(axis=1) == 1)
     # The deterministic greedy table is what predict returns, and the score is that table's.
-    actions, _ = model.predict(np.arange(100), deterministic=True)
+    actions, _ = model.predict(np.arange(20), deterministic=True)
     np.testing.assert_array_equal(np.argmax(table, axis=1), actions)
     assert scaled[-1] == pytest.approx(evaluator.scaled_return(table))
     events = list((tmp_path / "tb").rglob("events.out.tfevents.*"))
     assert events and events[0].parent.name == "DQN_1"
-    # The true-reward curve reaches TensorBoard, next to SB3's own keys.
+    # The true-reward curve and rollout mean reach TensorBoard, next to SB3's own keys.
     logged = b"".join(e.read_bytes() for e in events)
-    for tag in (b"eval/scaled_return", b"eval/average_return", b"train/loss"):
+    for tag in (b"eval/scaled_return", b"eval/mean_reward", b"train/loss", b"rollout/ep_true_rew_mean"):
         assert tag in logged, tag
     assert isinstance(model, DQN)
 
 
-def test_learned_reward_vec_env_reports_both_rewards(mdp) -> None:
-    table = np.random.default_rng(0).normal(size=(100, 4))
-    venv = make_learned_reward_vec_env(ENV_ID, "tabular_reward", table=table, n_envs=2, seed=0)
+def test_true_reward_callback_is_the_true_episode_return(mdp, make_env, tmp_path: Path) -> None:
+    """rollout/ep_true_rew_mean is the mean env return of finished episodes; with twice the true
+    weights SB3's rollout/ep_rew_mean is twice it."""
+    true_cb = TrueRewardCallback()
+    logger = configure(str(tmp_path), ["csv"])
+    train_sb3(
+        "ppo",
+        make_env,
+        1024,
+        reward=LinearFeatureReward(2 * mdp.reward_weights),
+        callbacks=[true_cb],
+        logger=logger,
+        seed=0,
+        n_envs=2,
+        n_steps=256,
+        batch_size=128,
+        n_epochs=1,
+    )
+    logger.close()
+    assert len(true_cb.episode_returns) > 0
+    lines = (tmp_path / "progress.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    last = dict(zip(header, lines[-1].split(",")))
+    assert float(last["rollout/ep_rew_mean"]) == pytest.approx(
+        2 * float(last["rollout/ep_true_rew_mean"]), rel=1e-5
+    )
+
+
+def test_learned_reward_vec_env_reports_both_rewards(mdp, make_env) -> None:
+    table = np.random.default_rng(0).normal(size=(20, 4))
+    venv = make_learned_reward_vec_env(make_env, RewardTable(table), n_envs=2, seed=0)
     obs = venv.reset()
     actions = np.array([0, 3])
     _, rewards, _, infos = venv.step(actions)
     np.testing.assert_allclose(rewards, table[obs, actions], rtol=1e-6)
     np.testing.assert_allclose([i["original_reward"] for i in infos], mdp.reward_matrix[obs, actions])
     with pytest.raises(ValueError, match="table"):
-        make_learned_reward_vec_env(ENV_ID, "advantage", table=table[:3])
-    with pytest.raises(ValueError, match="mode"):  # a table without a mode would train on the true reward
-        make_learned_reward_vec_env(ENV_ID, None, table=table)
+        make_learned_reward_vec_env(make_env, RewardTable(table[:3]))
 
 
 def test_callback_rejects_bad_frequency(evaluator) -> None:
@@ -159,10 +193,11 @@ def test_callback_rejects_bad_frequency(evaluator) -> None:
         PolicyEvaluationCallback(evaluator, eval_freq=10, tie_tol=-1e-6)
 
 
-def test_sb3_ppo_budget_and_unknown_algorithm(evaluator) -> None:
-    model, callback = train_sb3(
-        "ppo", ENV_ID, evaluator, 256, eval_freq=512, seed=0, n_envs=2, n_steps=64, batch_size=64, n_epochs=1
+def test_sb3_ppo_budget_and_unknown_algorithm(make_env, evaluator) -> None:
+    callback = PolicyEvaluationCallback(evaluator, eval_freq=512)
+    model = train_sb3(
+        "ppo", make_env, 256, callbacks=[callback], seed=0, n_envs=2, n_steps=64, batch_size=64, n_epochs=1
     )
     assert callback.timesteps[0] == 0 and callback.timesteps[-1] == model.num_timesteps
     with pytest.raises(ValueError, match="algorithm"):
-        train_sb3("a2c", ENV_ID, evaluator, 10)  # type: ignore[arg-type]
+        train_sb3("a2c", make_env, 10)  # type: ignore[arg-type]

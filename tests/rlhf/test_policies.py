@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import gymnasium as gym
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -11,15 +10,14 @@ from hypothesis.extra.numpy import arrays
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
-import delivery_env  # noqa: F401  (registers the env ids)
-from delivery_env import compile_board, delivery_task
-from rlhf.planning import PolicyEvaluator, value_iteration
+from rlhf.evaluation import PolicyEvaluator
+from rlhf.planning import value_iteration
 from rlhf.policies import GreedyAdvantagePolicy, TabularPolicy, observation_to_states, policy_from_reward
 
 
 @pytest.fixture(scope="module")
-def mdp():
-    return compile_board(delivery_task())
+def mdp(mdps):
+    return mdps.grid_mdp()
 
 
 @pytest.fixture(scope="module")
@@ -173,21 +171,38 @@ def test_greedy_true_advantage_is_optimal(mdp, evaluator) -> None:
     np.testing.assert_allclose(TabularPolicy.from_q_values(res.q_values).probabilities, policy.probabilities)
 
 
-def test_evaluate_policy_runs_on_greedy_advantage(mdp) -> None:
+def test_evaluate_policy_runs_on_greedy_advantage(mdps, mdp) -> None:
     v1 = value_iteration(mdp.transition_matrix, mdp.reward_matrix, mdp.terminal_mask, 1.0)
     res = value_iteration(mdp.transition_matrix, mdp.reward_matrix, mdp.terminal_mask, 0.999)
     policy = GreedyAdvantagePolicy(res.advantages, seed=0)
-    env = Monitor(gym.make("delivery_env/Delivery-v0"))
+    env = Monitor(mdps.TabularEnv(mdp, max_episode_steps=100))
     env.reset(seed=0)
     for deterministic in (True, False):
         rewards, lengths = evaluate_policy(
             policy, env, n_eval_episodes=25, deterministic=deterministic, return_episode_rewards=True
         )
-        # Optimal episodes: undiscounted return is V*_{γ=1}(s0) ∈ [34, 50], short and integral.
+        # Optimal episodes: undiscounted return is V*_{γ=1}(s0) ∈ [5, 10], short and integral.
         assert min(rewards) >= v1.values[mdp.initial_state_dist > 0].min() - 1e-9
-        assert max(rewards) <= 50 and max(lengths) <= 20
+        assert max(rewards) <= 10 and max(lengths) <= 10
         np.testing.assert_allclose(rewards, np.round(rewards))
     random_policy = TabularPolicy(np.full((mdp.n_states, 4), 0.25), seed=0)
     mean_random, _ = evaluate_policy(random_policy, env, n_eval_episodes=25)
     mean_greedy, _ = evaluate_policy(policy, env, n_eval_episodes=25)
-    assert mean_greedy > mean_random + 20
+    assert mean_greedy > mean_random + 5
+
+
+def test_policies_save_and_load_in_the_folder_format(tmp_path) -> None:
+    greedy = GreedyAdvantagePolicy(_advantage_with_ties(), tol=0.5, seed=0)
+    greedy.save(tmp_path / "g")
+    back = TabularPolicy.load(tmp_path / "g", seed=0)  # the base class reads either kind
+    assert type(back) is GreedyAdvantagePolicy and back.tol == 0.5
+    np.testing.assert_array_equal(back.advantage, greedy.advantage)
+    np.testing.assert_array_equal(back.probabilities, greedy.probabilities)
+    plain = TabularPolicy(np.full((3, 2), 0.5))
+    plain.save(tmp_path / "p")
+    assert type(TabularPolicy.load(tmp_path / "p")) is TabularPolicy
+    with pytest.raises(ValueError, match="holds a 'TabularPolicy', expected GreedyAdvantagePolicy"):
+        GreedyAdvantagePolicy.load(tmp_path / "p")
+    (tmp_path / "p" / "arrays.npz").write_bytes(b"")
+    with pytest.raises(ValueError, match="cannot read the arrays"):
+        TabularPolicy.load(tmp_path / "p")

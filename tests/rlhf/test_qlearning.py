@@ -1,8 +1,7 @@
-"""Tabular Q-learning: update rule, Corollary 7.1 with A* as reward, near-optimal on the delivery task."""
+"""Tabular Q-learning: update rule, Corollary 7.1 with A* as reward, near-optimal on a hand-made grid."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -12,18 +11,23 @@ import pytest
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import DummyVecEnv
 
-import delivery_env  # noqa: F401  (registers the env ids)
-from rlhf.planning import PolicyEvaluator, max_entropy_optimal_policy
+from rlhf.evaluation import PolicyEvaluator
+from rlhf.planning import max_entropy_optimal_policy
+from rlhf.policies import TabularPolicy
 from rlhf.qlearning import QLearning
 from rlhf.wrappers import LearnedRewardWrapper
 
-ENV_ID = "delivery_env/Delivery-v0"
+
+@pytest.fixture(scope="module")
+def mdp(mdps):
+    return mdps.grid_mdp()
 
 
 @pytest.fixture(scope="module")
-def mdp():
-    return gym.make(ENV_ID).unwrapped.mdp
+def make_env(mdps, mdp):
+    return lambda steps=200: mdps.TabularEnv(mdp, max_episode_steps=steps)
 
 
 @pytest.fixture(scope="module")
@@ -59,28 +63,28 @@ def test_terminal_does_not_bootstrap_truncation_does(end: str, expected: float) 
     assert model.q_table[0, 0] == pytest.approx(expected)
 
 
-def test_exploration_decays_per_step_globally() -> None:
-    model = QLearning(ENV_ID, seed=0).learn(300)
+def test_exploration_decays_per_step_globally(make_env) -> None:
+    model = QLearning(make_env(), seed=0).learn(300)
     assert model.exploration_rate == pytest.approx(0.4 * 0.99**300)
-    floor = QLearning(ENV_ID, seed=0, exploration_final_eps=0.1).learn(300)
+    floor = QLearning(make_env(), seed=0, exploration_final_eps=0.1).learn(300)
     assert floor.exploration_rate == pytest.approx(0.1)
 
 
-def test_episodes_respect_the_time_limit() -> None:
-    env = gym.make(ENV_ID, max_episode_steps=7)
-    model = QLearning(env, seed=0, exploration_initial_eps=1.0, exploration_decay=1.0).learn(2000)
+def test_episodes_respect_the_time_limit(make_env) -> None:
+    model = QLearning(make_env(7), seed=0, exploration_initial_eps=1.0, exploration_decay=1.0).learn(2000)
     assert max(e["l"] for e in model.ep_info_buffer) <= 7
-    capped = QLearning(ENV_ID, seed=0, max_episode_steps=5, exploration_decay=1.0).learn(500)
+    assert model.n_episodes >= 2000 // 7
+    capped = QLearning(make_env(), seed=0, max_episode_steps=5, exploration_decay=1.0).learn(500)
     assert max(e["l"] for e in capped.ep_info_buffer) <= 5
 
 
-def test_corollary_7_1_true_advantage_as_reward_gives_the_optimal_set(mdp, evaluator) -> None:
+def test_corollary_7_1_true_advantage_as_reward_gives_the_optimal_set(mdp, make_env, evaluator) -> None:
     """With r = A* (max_a A* = 0), Q-learning's greedy set equals the true optimal set (Corollary 7.1)."""
     adv = evaluator.optimal.advantages
-    env = LearnedRewardWrapper.advantage(gym.make(ENV_ID), adv)
+    env = LearnedRewardWrapper.advantage_as_reward(make_env(), adv)
     model = QLearning(env, seed=0).learn(30_000)
     starts = mdp.initial_state_dist > 0
-    learned = model.greedy_policy(tol=1e-6) > 0
+    learned = model.greedy_policy(tol=1e-6).probabilities > 0
     optimal = evaluator.optimal_policy > 0
     np.testing.assert_array_equal(learned[starts], optimal[starts])
     assert evaluator.scaled_return(model.greedy_policy()) == pytest.approx(1.0)
@@ -88,15 +92,15 @@ def test_corollary_7_1_true_advantage_as_reward_gives_the_optimal_set(mdp, evalu
     assert np.all(model.q_table[starts] <= 1e-9)
 
 
-def test_true_reward_reaches_near_optimal_within_budget(evaluator) -> None:
-    model = QLearning(ENV_ID, seed=0).learn(20_000)
+def test_true_reward_reaches_near_optimal_within_budget(make_env, evaluator) -> None:
+    model = QLearning(make_env(), seed=0).learn(20_000)
     assert evaluator.scaled_return(model.greedy_policy()) >= 0.9
 
 
-def test_same_seed_same_q_table() -> None:
-    a = QLearning(ENV_ID, seed=3).learn(3000).q_table
-    b = QLearning(ENV_ID, seed=3).learn(3000).q_table
-    c = QLearning(ENV_ID, seed=4).learn(3000).q_table
+def test_same_seed_same_q_table(make_env) -> None:
+    a = QLearning(make_env(), seed=3).learn(3000).q_table
+    b = QLearning(make_env(), seed=3).learn(3000).q_table
+    c = QLearning(make_env(), seed=4).learn(3000).q_table
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
 
@@ -112,67 +116,76 @@ class StopAfter(BaseCallback):
         return self.n_calls < self.n
 
 
-def test_callback_false_stops_training() -> None:
+def test_callback_false_stops_training(make_env) -> None:
     callback = StopAfter(123)
-    model = QLearning(ENV_ID, seed=0).learn(10_000, callback=callback)
+    model = QLearning(make_env(), seed=0).learn(10_000, callback=callback)
     assert model.num_timesteps == 123 and callback.n_calls == 123
     assert {"action", "reward", "obs", "info"} <= callback.seen_keys
     calls = []
-    QLearning(ENV_ID, seed=0).learn(50, callback=lambda loc, glob: calls.append(1) or len(calls) < 10)
+    QLearning(make_env(), seed=0).learn(50, callback=lambda loc, glob: calls.append(1) or len(calls) < 10)
     assert len(calls) == 10
 
 
-def test_predict_contract_and_evaluate_policy() -> None:
-    model = QLearning(ENV_ID, seed=0).learn(20_000)
+def test_predict_contract_and_evaluate_policy(make_env) -> None:
+    model = QLearning(make_env(), seed=0).learn(20_000)
     a, state = model.predict(5, deterministic=True)
     assert a.shape == () and state is None
     batch, _ = model.predict(np.arange(10), deterministic=True)
     np.testing.assert_array_equal(batch, np.argmax(model.q_table[:10], axis=1))
-    mean, _ = evaluate_policy(model, gym.make(ENV_ID), n_eval_episodes=10, warn=False)
-    assert mean > 30
+    mean, _ = evaluate_policy(model, make_env(), n_eval_episodes=10, warn=False)
+    assert mean > 4  # V* of the start states is 5 … 10
 
 
-def test_save_load_roundtrip(tmp_path: Path) -> None:
-    model = QLearning(ENV_ID, seed=0, learning_rate=0.3).learn(2000)
+def test_save_load_roundtrip(make_env, tmp_path: Path) -> None:
+    model = QLearning(make_env(), seed=0, learning_rate=0.3).learn(2000)
     path = model.save(tmp_path / "q")
-    assert path.name == "q.npz" and not list(tmp_path.glob(".*tmp"))
+    assert sorted(p.name for p in path.iterdir()) == ["arrays.npz", "config.json"]
+    assert not list(tmp_path.glob(".*tmp"))
     loaded = QLearning.load(path)
     np.testing.assert_array_equal(loaded.q_table, model.q_table)
     assert loaded.learning_rate == 0.3 and loaded.num_timesteps == 2000 and loaded.env is None
+    assert loaded.n_episodes == model.n_episodes
     np.testing.assert_array_equal(
-        loaded.predict(np.arange(100), deterministic=True)[0],
-        model.predict(np.arange(100), deterministic=True)[0],
+        loaded.predict(np.arange(20), deterministic=True)[0],
+        model.predict(np.arange(20), deterministic=True)[0],
     )
-    with np.load(path, allow_pickle=False) as data:
-        assert json.loads(str(data["config"]))["format_version"] == 1
     # Continue training on an env.
-    resumed = QLearning.load(path, env=gym.make(ENV_ID))
+    resumed = QLearning.load(path, env=make_env())
     resumed.learn(100, reset_num_timesteps=False)
     assert resumed.num_timesteps == 2100
-    np.savez(tmp_path / "other.npz", weights=np.zeros(3))
-    with pytest.raises(ValueError, match="not a QLearning file"):
-        QLearning.load(tmp_path / "other.npz")
-    # Damaged configs: one clear ValueError naming the file, not a KeyError/AttributeError.
-    header = {"format_version": 1, "class": "QLearning"}
-    for config, match in (
-        ("not json", "not JSON"),
-        ("[1, 2]", "not a JSON object"),
-        (header, "lacks n_states"),
+    # Damaged files: one clear ValueError naming the file, not a KeyError/AttributeError.
+    config = path / "config.json"
+    for text, match in (
+        ("not json", "not valid JSON"),
+        ("[1, 2]", "expected a JSON object"),
+        ('{"format_version": 2, "class": "QLearning"}', "lacks n_states"),
+        ('{"format_version": 1, "class": "QLearning"}', "format_version 1, expected 2"),
     ):
-        text = config if isinstance(config, str) else json.dumps(config)
-        np.savez(tmp_path / "damaged.npz", q_table=np.zeros((2, 2)), config=np.array(text))
+        config.write_text(text)
         with pytest.raises(ValueError, match=match):
-            QLearning.load(tmp_path / "damaged.npz")
+            QLearning.load(path)
+    with pytest.raises(ValueError, match="cannot read the saved config"):
+        QLearning.load(tmp_path / "nothing")
 
 
-def test_logging_to_csv_and_tensorboard(tmp_path: Path) -> None:
-    model = QLearning(ENV_ID, seed=0, log_interval=5, logger=configure(str(tmp_path / "csv"), ["csv"]))
+def test_logging_to_csv_and_tensorboard(mdp, make_env, tmp_path: Path) -> None:
+    env = LearnedRewardWrapper.linear_reward(make_env(), 2 * mdp.reward_weights)
+    model = QLearning(env, seed=0, log_interval=5, logger=configure(str(tmp_path / "csv"), ["csv"]))
     model.learn(2000)
     lines = (tmp_path / "csv" / "progress.csv").read_text().splitlines()
     header = lines[0].split(",")
-    assert {"rollout/ep_rew_mean", "rollout/exploration_rate", "time/total_timesteps"} <= set(header)
+    keys = {
+        "rollout/ep_rew_mean",
+        "rollout/ep_true_rew_mean",
+        "rollout/exploration_rate",
+        "time/total_timesteps",
+    }
+    assert keys <= set(header)
     assert len(lines) > 3
-    tb = QLearning(ENV_ID, seed=0, tensorboard_log=tmp_path / "tb").learn(500, tb_log_name="run")
+    last = dict(zip(header, lines[-1].split(",")))
+    # The learned reward is twice the true one: the two episode means say so.
+    assert float(last["rollout/ep_rew_mean"]) == pytest.approx(2 * float(last["rollout/ep_true_rew_mean"]))
+    tb = QLearning(make_env(), seed=0, tensorboard_log=tmp_path / "tb").learn(500, tb_log_name="run")
     assert list((tmp_path / "tb" / "run_1").glob("events.out.tfevents.*"))
     assert tb.num_timesteps == 500
 
@@ -181,22 +194,31 @@ def test_logging_to_csv_and_tensorboard(tmp_path: Path) -> None:
     "kwargs",
     [{"learning_rate": 0.0}, {"gamma": 1.5}, {"exploration_decay": 2.0}, {"max_episode_steps": 0}],
 )
-def test_bad_hyper_parameters(kwargs: dict) -> None:
+def test_bad_hyper_parameters(make_env, kwargs: dict) -> None:
     with pytest.raises(ValueError, match=next(iter(kwargs))):
-        QLearning(ENV_ID, **kwargs)
+        QLearning(make_env(), **kwargs)
 
 
-def test_bad_budget_and_spaces() -> None:
+def test_bad_budget_spaces_and_env_kinds(make_env) -> None:
     with pytest.raises(ValueError, match="total_timesteps"):
-        QLearning(ENV_ID).learn(-1)
+        QLearning(make_env()).learn(-1)
     with pytest.raises(ValueError, match="log_interval"):  # was a ZeroDivisionError at the first episode end
-        QLearning(ENV_ID).learn(10, log_interval=0)
+        QLearning(make_env()).learn(10, log_interval=0)
     with pytest.raises(ValueError, match="Discrete"):
         QLearning(gym.make("CartPole-v1"))
+    # A vectorised env gets a clear TypeError (it used to fail inside DummyVecEnv.reset(seed=...)).
+    with pytest.raises(TypeError, match=r"single gymnasium\.Env, got a vectorised DummyVecEnv"):
+        QLearning(DummyVecEnv([make_env]))
+    with pytest.raises(TypeError, match=r"gymnasium\.Env or an env id"):
+        QLearning(object())  # type: ignore[arg-type]
+    # A registered id works (Gymnasium's own FrozenLake: Discrete states and actions).
+    assert QLearning("FrozenLake-v1", seed=0).learn(50).num_timesteps == 50
 
 
-def test_greedy_policy_is_max_entropy_over_ties() -> None:
-    model = QLearning(ENV_ID, seed=0)
-    np.testing.assert_allclose(model.greedy_policy(), max_entropy_optimal_policy(np.zeros((100, 4))))
+def test_greedy_policy_is_uniform_over_ties(make_env) -> None:
+    model = QLearning(make_env(), seed=0)
+    policy = model.greedy_policy()
+    assert isinstance(policy, TabularPolicy)
+    np.testing.assert_allclose(policy.probabilities, max_entropy_optimal_policy(np.zeros((20, 4))))
     with pytest.raises(ValueError, match="tol"):
         model.greedy_policy(tol=-1.0)

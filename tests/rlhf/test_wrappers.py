@@ -10,17 +10,20 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-import delivery_env  # noqa: F401  (registers the env ids)
-from rlhf.planning import PolicyEvaluator, max_entropy_optimal_policy, value_iteration
+from rlhf.evaluation import PolicyEvaluator
+from rlhf.planning import max_entropy_optimal_policy, value_iteration
 from rlhf.policies import GreedyAdvantagePolicy, TabularPolicy
-from rlhf.wrappers import LearnedRewardWrapper, shift_advantage
-
-ENV_ID = "delivery_env/Delivery-v0"
+from rlhf.wrappers import LearnedRewardWrapper, LinearFeatureReward, RewardTable, shift_advantage
 
 
 @pytest.fixture(scope="module")
-def mdp():
-    return gym.make(ENV_ID).unwrapped.mdp
+def mdp(mdps):
+    return mdps.grid_mdp()
+
+
+@pytest.fixture(scope="module")
+def make_env(mdps, mdp):
+    return lambda: mdps.TabularEnv(mdp, max_episode_steps=30)
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +36,7 @@ def _drive_every_state_action(env: gym.Env, mdp) -> tuple[np.ndarray, np.ndarray
     starts = np.flatnonzero(mdp.initial_state_dist > 0)
     rewards = np.full((mdp.n_states, 4), np.nan)
     original = np.full((mdp.n_states, 4), np.nan)
-    features = np.full((mdp.n_states, 4, mdp.n_features), np.nan)
+    features = np.full((mdp.n_states, 4, mdp.reward_weights.size), np.nan)
     for s in starts:
         for a in range(4):
             obs, _ = env.reset(options={"start_state": int(s)})
@@ -45,41 +48,43 @@ def _drive_every_state_action(env: gym.Env, mdp) -> tuple[np.ndarray, np.ndarray
     return starts, rewards, original, features
 
 
-@pytest.mark.parametrize("mode", ["tabular_reward", "advantage"])
-def test_tabular_modes_give_the_table_on_every_state_action(mdp, table, mode) -> None:
-    env = getattr(LearnedRewardWrapper, mode)(gym.make(ENV_ID), table)
+@pytest.mark.parametrize("constructor", ["tabular_reward", "advantage_as_reward"])
+def test_tables_give_the_table_on_every_state_action(mdp, make_env, table, constructor) -> None:
+    env = getattr(LearnedRewardWrapper, constructor)(make_env(), table)
+    assert isinstance(env.reward, RewardTable)
     starts, rewards, original, _ = _drive_every_state_action(env, mdp)
     np.testing.assert_array_equal(rewards[starts], table[starts])
     # The env's own reward is kept, exactly (deterministic dynamics: r(s, a) = reward_matrix).
     np.testing.assert_array_equal(original[starts], mdp.reward_matrix[starts])
 
 
-def test_shifted_mode_gives_the_shifted_table(mdp, table) -> None:
-    env = LearnedRewardWrapper.shifted_advantage(gym.make(ENV_ID), table)
+def test_shifted_advantage_gives_the_shifted_table(mdp, make_env, table) -> None:
+    env = LearnedRewardWrapper.shifted_advantage(make_env(), table)
     starts, rewards, original, _ = _drive_every_state_action(env, mdp)
     np.testing.assert_allclose(rewards[starts], shift_advantage(table)[starts])
     np.testing.assert_array_equal(original[starts], mdp.reward_matrix[starts])
-    assert np.allclose(env.reward_table.max(axis=1), 0.0)
+    assert np.allclose(env.table.max(axis=1), 0.0)
 
 
-def test_linear_mode_is_features_dot_weights(mdp) -> None:
-    w = np.array([-0.5, 3.0, -7.0, 0.25, -2.0, -1.0])
-    env = LearnedRewardWrapper.linear_reward(gym.make(ENV_ID), w)
+def test_linear_reward_is_features_dot_weights(mdp, make_env) -> None:
+    w = np.array([-0.5, 3.0, -7.0, 0.25])
+    env = LearnedRewardWrapper.linear_reward(make_env(), w)
+    assert isinstance(env.reward, LinearFeatureReward) and env.table is None
     starts, rewards, original, features = _drive_every_state_action(env, mdp)
     np.testing.assert_allclose(rewards[starts], features[starts] @ w)
     np.testing.assert_allclose(rewards[starts], (mdp.expected_features @ w)[starts])
     np.testing.assert_array_equal(original[starts], mdp.reward_matrix[starts])
     # With the true weights the learned reward is the true reward.
-    true_env = LearnedRewardWrapper.linear_reward(gym.make(ENV_ID), mdp.reward_weights)
+    true_env = LearnedRewardWrapper(make_env(), LinearFeatureReward(mdp.reward_weights))
     _, true_rewards, _, _ = _drive_every_state_action(true_env, mdp)
     np.testing.assert_array_equal(true_rewards[starts], original[starts])
 
 
 @pytest.mark.parametrize("vec_env", ["dummy", "subproc"])
-def test_wrapper_tracks_state_under_vec_envs(mdp, table, vec_env) -> None:
+def test_wrapper_tracks_state_under_vec_envs(mdp, make_env, table, vec_env) -> None:
     """Auto-resets inside DummyVecEnv / SubprocVecEnv must not confuse the wrapper's current state."""
-    fns = [lambda: LearnedRewardWrapper.tabular_reward(gym.make(ENV_ID), table) for _ in range(3)]
-    # "fork": the workers inherit the registered env ids (a spawned worker would not import delivery_env).
+    fns = [lambda: LearnedRewardWrapper.tabular_reward(make_env(), table) for _ in range(3)]
+    # "fork": the workers inherit the test module (a spawned worker would have to import it).
     venv = DummyVecEnv(fns) if vec_env == "dummy" else SubprocVecEnv(fns, start_method="fork")
     venv.seed(0)
     obs = venv.reset()
@@ -96,18 +101,18 @@ def test_wrapper_tracks_state_under_vec_envs(mdp, table, vec_env) -> None:
     assert n_done > 0  # some episodes ended and were auto-reset
 
 
-def test_wrapper_errors(mdp, table) -> None:
-    with pytest.raises(ValueError, match="mode"):
-        LearnedRewardWrapper(gym.make(ENV_ID), "reward", table=table)  # type: ignore[arg-type]
+def test_wrapper_errors(mdp, make_env, table) -> None:
+    with pytest.raises(TypeError, match="RewardTable or a LinearFeatureReward"):
+        LearnedRewardWrapper(make_env(), table)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="shape"):
-        LearnedRewardWrapper.advantage(gym.make(ENV_ID), table[:5])
+        LearnedRewardWrapper.advantage_as_reward(make_env(), table[:5])
     with pytest.raises(ValueError, match="weights"):
-        LearnedRewardWrapper(gym.make(ENV_ID), "linear_reward")
+        LinearFeatureReward(np.zeros((2, 2)))
     with pytest.raises(ValueError, match="NaN"):
-        LearnedRewardWrapper.tabular_reward(gym.make(ENV_ID), np.full((mdp.n_states, 4), np.nan))
+        LearnedRewardWrapper.tabular_reward(make_env(), np.full((mdp.n_states, 4), np.nan))
     with pytest.raises(RuntimeError, match="reset"):
-        LearnedRewardWrapper.advantage(gym.make(ENV_ID, disable_env_checker=True).unwrapped, table).step(0)
-    env = LearnedRewardWrapper.linear_reward(gym.make(ENV_ID), np.ones(3))
+        LearnedRewardWrapper.advantage_as_reward(make_env(), table).step(0)
+    env = LearnedRewardWrapper.linear_reward(make_env(), np.ones(3))
     env.reset(seed=0)
     with pytest.raises(ValueError, match="features"):
         env.step(0)
@@ -138,17 +143,17 @@ def test_theorem_7_1_max_zero_is_what_makes_advantage_safe_as_reward(mdp) -> Non
     """
     ev = PolicyEvaluator.from_mdp(mdp)
     adv = ev.optimal.advantages
-    on_advantage = TabularPolicy.from_reward(mdp.transition_sparse, adv, mdp.terminal_mask)
+    on_advantage = TabularPolicy.from_reward(mdp.transition_matrix, adv, mdp.terminal_mask)
     assert ev.scaled_return(on_advantage.probabilities) == pytest.approx(1.0)
     offset = np.random.default_rng(3).uniform(0, 5, size=(mdp.n_states, 1))
     offset_adv = adv + offset
     assert ev.scaled_return(GreedyAdvantagePolicy(offset_adv).probabilities) == pytest.approx(1.0)
-    mistaken = TabularPolicy.from_reward(mdp.transition_sparse, offset_adv, mdp.terminal_mask)
+    mistaken = TabularPolicy.from_reward(mdp.transition_matrix, offset_adv, mdp.terminal_mask)
     assert ev.scaled_return(mistaken.probabilities) < 0.5
-    fixed = TabularPolicy.from_reward(mdp.transition_sparse, shift_advantage(offset_adv), mdp.terminal_mask)
+    fixed = TabularPolicy.from_reward(mdp.transition_matrix, shift_advantage(offset_adv), mdp.terminal_mask)
     assert ev.scaled_return(fixed.probabilities) == pytest.approx(1.0)
     # And Q* of the shifted advantage is the advantage itself (V* = 0 everywhere).
-    res = value_iteration(mdp.transition_sparse, shift_advantage(offset_adv), mdp.terminal_mask, 0.999)
+    res = value_iteration(mdp.transition_matrix, shift_advantage(offset_adv), mdp.terminal_mask, 0.999)
     np.testing.assert_allclose(res.values, 0.0, atol=1e-9)
     np.testing.assert_array_equal(
         max_entropy_optimal_policy(res.q_values) > 0, max_entropy_optimal_policy(adv) > 0
