@@ -276,7 +276,7 @@ class Board:
                 raise BoardError(f"board {name!r}: 'rows' must be a list of strings")
             return cls.from_strings(rows, name=name)
         if "board" in data:
-            return cls.from_codes(data["board"], name=name)  # type: ignore[arg-type]
+            return cls.from_codes(data["board"], name=name)
         raise BoardError(f"board {name!r}: expected a 'rows' (text) or 'board' (integer codes) field")
 
     def save(self, path: str | os.PathLike[str]) -> None:

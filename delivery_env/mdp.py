@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -39,7 +40,7 @@ ACTION_DELTAS.flags.writeable = False
 N_ACTIONS = 4
 
 
-def _readonly(a: NDArray) -> NDArray:
+def _readonly(a: NDArray[Any]) -> NDArray[Any]:
     a.flags.writeable = False
     return a
 
@@ -212,7 +213,12 @@ class DeliveryMDP:
         """``(S, A)``: expected reward ``E[φ(s, a, s')ᵀ w]``."""
         return _readonly(self.expected_features @ self.reward_weights)
 
-    def features(self, state: int | NDArray, action: int | NDArray, next_state: int | NDArray) -> NDArray:
+    def features(
+        self,
+        state: int | NDArray[np.int64],
+        action: int | NDArray[np.int64],
+        next_state: int | NDArray[np.int64],
+    ) -> NDArray[np.float64]:
         """φ(s, a, s') for arrays of transitions (``(..., K)``), without building the dense tensor."""
         del action  # φ depends on (s, s') only: a move changes the cell unless it bumps.
         codes = self.board.tiles.ravel().astype(np.int64)

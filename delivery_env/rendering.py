@@ -110,16 +110,22 @@ def _coords(n: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     return t[:, None], t[None, :]
 
 
-def _disc(y: NDArray, x: NDArray, cy: float, cx: float, r: float, ry: float | None = None) -> NDArray:
+def _disc(
+    y: NDArray[np.float64], x: NDArray[np.float64], cy: float, cx: float, r: float, ry: float | None = None
+) -> NDArray[np.bool_]:
     ry = r if ry is None else ry
     return ((y - cy) / ry) ** 2 + ((x - cx) / r) ** 2 <= 1.0
 
 
-def _rect(y: NDArray, x: NDArray, y0: float, y1: float, x0: float, x1: float) -> NDArray:
+def _rect(
+    y: NDArray[np.float64], x: NDArray[np.float64], y0: float, y1: float, x0: float, x1: float
+) -> NDArray[np.bool_]:
     return (y >= y0) & (y <= y1) & (x >= x0) & (x <= x1)
 
 
-def _layers(kind: str, y: NDArray, x: NDArray) -> list[tuple[NDArray, tuple[int, int, int]]]:
+def _layers(
+    kind: str, y: NDArray[np.float64], x: NDArray[np.float64]
+) -> list[tuple[NDArray[np.bool_], tuple[int, int, int]]]:
     """The icon of one tile kind as (mask, colour) layers, painted in order."""
     if kind == "goal":
         pole = _rect(y, x, 0.15, 0.88, 0.26, 0.32)
@@ -179,7 +185,8 @@ _MUDDY = frozenset(
 
 def _downsample(img: NDArray[np.float64], ss: int) -> NDArray[np.float64]:
     n = img.shape[0] // ss
-    return img.reshape(n, ss, n, ss, -1).mean(axis=(1, 3))
+    out: NDArray[np.float64] = img.reshape(n, ss, n, ss, -1).mean(axis=(1, 3))
+    return out
 
 
 @lru_cache(maxsize=8)

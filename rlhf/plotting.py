@@ -47,7 +47,7 @@ def save_figure(fig: Any, path: str | os.PathLike[str], *, dpi: int = 120, close
 
 
 def plot_learning_curves(
-    curves: dict[str, tuple[NDArray, NDArray]],
+    curves: dict[str, tuple[NDArray[Any], NDArray[Any]]],
     path: str | os.PathLike[str],
     *,
     levels: dict[str, float] | None = None,
@@ -129,7 +129,7 @@ def plot_board_heatmaps(
     shape: tuple[int, int],
     path: str | os.PathLike[str],
     *,
-    cell_labels: Sequence[str] | NDArray | None = None,
+    cell_labels: Sequence[str] | NDArray[Any] | None = None,
     mask: NDArray[np.bool_] | None = None,
     no_arrows: NDArray[np.bool_] | None = None,
     annotate: bool = True,
@@ -161,30 +161,14 @@ def plot_board_heatmaps(
     plt = pyplot()
     h, w = shape
     s_count = h * w
-    labels = None
-    if cell_labels is not None:
-        labels = (
-            np.array([list(row) for row in cell_labels])
-            if not isinstance(cell_labels, np.ndarray)
-            else cell_labels
-        )
-        if labels.shape != (h, w):
-            raise ValueError(f"cell_labels: expected {h} rows of {w} characters, got shape {labels.shape}")
+    labels = _cell_label_grid(cell_labels, h, w)
     n = len(panels)
     ncols = max(1, min(ncols, n))
     nrows = int(np.ceil(n / ncols))
     fig, axes = plt.subplots(nrows, ncols, figsize=(5.4 * ncols, 5.0 * nrows), squeeze=False)
     try:
-        ys, xs = np.divmod(np.arange(s_count), w)
         for ax, panel in zip(axes.ravel(), panels):
-            vals = np.asarray(panel.values, dtype=np.float64)
-            if vals.ndim == 2:
-                vals = vals.max(axis=1)
-            if vals.shape != (s_count,):
-                raise ValueError(f"panel {panel.title!r}: expected {s_count} cells, got shape {vals.shape}")
-            vals = vals.copy()
-            if mask is not None:
-                vals[np.asarray(mask, dtype=bool)] = np.nan
+            vals = _panel_values(panel, s_count, mask)
             grid = vals.reshape(h, w)
             finite = grid[np.isfinite(grid)]
             vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
@@ -194,59 +178,14 @@ def plot_board_heatmaps(
             image = ax.imshow(grid, cmap=panel.cmap, vmin=vmin, vmax=vmax, origin="upper")
             fig.colorbar(image, ax=ax, fraction=0.046, pad=0.03)
             if annotate and h * w <= 400:
-                for r in range(h):
-                    for c in range(w):
-                        v = grid[r, c]
-                        if np.isfinite(v):
-                            ax.text(
-                                c,
-                                r + 0.3,
-                                f"{v:.3g}",
-                                ha="center",
-                                va="center",
-                                fontsize=5.5,
-                                color="white",
-                                path_effects=_outline(),
-                            )
+                _draw_values(ax, grid)
             if labels is not None:
-                for r in range(h):
-                    for c in range(w):
-                        if labels[r, c].strip() not in ("", "."):
-                            ax.text(
-                                c - 0.42,
-                                r - 0.3,
-                                labels[r, c],
-                                ha="left",
-                                va="center",
-                                fontsize=7,
-                                color="white",
-                                path_effects=_outline(),
-                            )
+                _draw_labels(ax, labels)
             if panel.policy is not None:
-                pi = np.asarray(panel.policy, dtype=np.float64)
-                if pi.shape != (s_count, action_deltas.shape[0]):
-                    raise ValueError(
-                        f"panel {panel.title!r}: policy shape {pi.shape}, expected ({s_count}, {action_deltas.shape[0]})"
-                    )
                 keep = np.isfinite(vals)
                 if no_arrows is not None:
                     keep &= ~np.asarray(no_arrows, dtype=bool)
-                for a, (dr, dc) in enumerate(action_deltas):
-                    p = pi[:, a] * keep
-                    sel = p > 0
-                    ax.quiver(
-                        xs[sel],
-                        ys[sel],
-                        dc * p[sel] * 0.38,
-                        dr * p[sel] * 0.38,
-                        angles="xy",
-                        scale_units="xy",
-                        scale=1,
-                        color="white",
-                        width=0.006,
-                        edgecolor="black",
-                        linewidth=0.3,
-                    )
+                _draw_policy(ax, panel, keep, w, action_deltas)
             ax.set_title(panel.title, fontsize=9)
             ax.set_xticks(range(w))
             ax.set_yticks(range(h))
@@ -261,7 +200,98 @@ def plot_board_heatmaps(
     return out
 
 
-def _outline():  # type: ignore[no-untyped-def]
+def _cell_label_grid(cell_labels: Sequence[str] | NDArray[Any] | None, h: int, w: int) -> NDArray[Any] | None:
+    if cell_labels is None:
+        return None
+    labels = (
+        np.array([list(row) for row in cell_labels])
+        if not isinstance(cell_labels, np.ndarray)
+        else cell_labels
+    )
+    if labels.shape != (h, w):
+        raise ValueError(f"cell_labels: expected {h} rows of {w} characters, got shape {labels.shape}")
+    return labels
+
+
+def _panel_values(panel: BoardPanel, s_count: int, mask: NDArray[np.bool_] | None) -> NDArray[np.float64]:
+    """``(S,)`` the panel's values (max over actions for an ``(S, A)`` array), NaN on ``mask``."""
+    vals = np.asarray(panel.values, dtype=np.float64)
+    if vals.ndim == 2:
+        vals = vals.max(axis=1)
+    if vals.shape != (s_count,):
+        raise ValueError(f"panel {panel.title!r}: expected {s_count} cells, got shape {vals.shape}")
+    vals = vals.copy()
+    if mask is not None:
+        vals[np.asarray(mask, dtype=bool)] = np.nan
+    return vals
+
+
+def _draw_values(ax: Any, grid: NDArray[np.float64]) -> None:
+    h, w = grid.shape
+    for r in range(h):
+        for c in range(w):
+            v = grid[r, c]
+            if np.isfinite(v):
+                ax.text(
+                    c,
+                    r + 0.3,
+                    f"{v:.3g}",
+                    ha="center",
+                    va="center",
+                    fontsize=5.5,
+                    color="white",
+                    path_effects=_outline(),
+                )
+
+
+def _draw_labels(ax: Any, labels: NDArray[Any]) -> None:
+    h, w = labels.shape
+    for r in range(h):
+        for c in range(w):
+            if labels[r, c].strip() not in ("", "."):
+                ax.text(
+                    c - 0.42,
+                    r - 0.3,
+                    labels[r, c],
+                    ha="left",
+                    va="center",
+                    fontsize=7,
+                    color="white",
+                    path_effects=_outline(),
+                )
+
+
+def _draw_policy(
+    ax: Any, panel: BoardPanel, keep: NDArray[np.bool_], w: int, action_deltas: NDArray[np.int64]
+) -> None:
+    """Arrows of length ∝ probability for the panel's policy on the ``keep`` cells."""
+    assert panel.policy is not None
+    s_count = keep.shape[0]
+    pi = np.asarray(panel.policy, dtype=np.float64)
+    if pi.shape != (s_count, action_deltas.shape[0]):
+        raise ValueError(
+            f"panel {panel.title!r}: policy shape {pi.shape}, expected ({s_count}, {action_deltas.shape[0]})"
+        )
+    ys, xs = np.divmod(np.arange(s_count), w)
+    for a, (dr, dc) in enumerate(action_deltas):
+        p = pi[:, a] * keep
+        sel = p > 0
+        ax.quiver(
+            xs[sel],
+            ys[sel],
+            dc * p[sel] * 0.38,
+            dr * p[sel] * 0.38,
+            angles="xy",
+            scale_units="xy",
+            scale=1,
+            color="white",
+            width=0.006,
+            edgecolor="black",
+            linewidth=0.3,
+        )
+
+
+def _outline() -> list[Any]:
     import matplotlib.patheffects as pe
 
     return [pe.withStroke(linewidth=1.2, foreground="black")]
