@@ -60,6 +60,9 @@ from rlhf.successor_features import generate_policy_set  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 
+#: Extra constructor arguments of every learner (``--gradient autograd`` sets ``gradient="autograd"``).
+LEARNER_KW: dict[str, Any] = {}
+
 
 @dataclass
 class Reference:
@@ -234,7 +237,7 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     "P_Σr → Â* (ref LR 2, 1000 steps)",
                     ds,
                     data_s,
-                    lambda: AdvantageLearner(mdp, learning_rate=2.0, n_steps=1000),
+                    lambda: AdvantageLearner(mdp, **LEARNER_KW, learning_rate=2.0, n_steps=1000),
                     ev,
                     ref_pr,
                 )
@@ -245,7 +248,7 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     "P_Σr → Â* (ours: default)",
                     ds,
                     data_s,
-                    lambda: AdvantageLearner(mdp),
+                    lambda: AdvantageLearner(mdp, **LEARNER_KW),
                     ev,
                     ref_pr,
                 )
@@ -256,7 +259,14 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     f"P_regret SF r̂ (LR 0.5, {rg_steps} steps)",
                     ds,
                     data_s + pset_s,
-                    partial(RegretLearner, mdp, features="tabular", policy_set=pset, n_steps=rg_steps),
+                    partial(
+                        RegretLearner,
+                        mdp,
+                        **LEARNER_KW,
+                        features="tabular",
+                        policy_set=pset,
+                        n_steps=rg_steps,
+                    ),
                     ev,
                     ref_rg,
                 )
@@ -270,6 +280,7 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     partial(
                         RegretLearner,
                         mdp,
+                        **LEARNER_KW,
                         features="tabular",
                         policy_set=pset,
                         n_steps=rg_steps,
@@ -285,7 +296,7 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     "P_regret SF r̂ (ours: default)",
                     ds,
                     data_s + pset_s,
-                    lambda: RegretLearner(mdp, features="tabular", policy_set=pset),
+                    lambda: RegretLearner(mdp, **LEARNER_KW, features="tabular", policy_set=pset),
                     ev,
                     ref_rg,
                 )
@@ -296,7 +307,7 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     "P_regret exact r̂ (ours: default)",
                     ds,
                     data_s,
-                    lambda: ExactRegretLearner(mdp, features="tabular"),
+                    lambda: ExactRegretLearner(mdp, **LEARNER_KW, features="tabular"),
                     ev,
                 )
             )
@@ -307,7 +318,7 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     "P_Σr r̂ (ours: default)",
                     ds,
                     data_s,
-                    lambda: PartialReturnLearner(mdp),
+                    lambda: PartialReturnLearner(mdp, **LEARNER_KW),
                     ev,
                 )
             )
@@ -317,7 +328,7 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     "P_regret SF r̂ (ours: default)",
                     ds,
                     data_s + pset_s,
-                    lambda: RegretLearner(mdp, policy_set=pset),
+                    lambda: RegretLearner(mdp, **LEARNER_KW, policy_set=pset),
                     ev,
                 )
             )
@@ -327,7 +338,7 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     "P_regret exact r̂ (ours: default)",
                     ds,
                     data_s,
-                    lambda: ExactRegretLearner(mdp),
+                    lambda: ExactRegretLearner(mdp, **LEARNER_KW),
                     ev,
                 )
             )
@@ -368,7 +379,7 @@ def bench_delivery_human(long: bool) -> list[Row]:
             "P_regret SF (LR 0.5, 200 steps)",
             ds,
             data_s + pset_s,
-            lambda: RegretLearner(mdp, policy_set=pset, learning_rate=0.5, n_steps=200),
+            lambda: RegretLearner(mdp, **LEARNER_KW, policy_set=pset, learning_rate=0.5, n_steps=200),
             ev,
             "H-regret-200",
         ),
@@ -377,7 +388,7 @@ def bench_delivery_human(long: bool) -> list[Row]:
             "P_regret SF (LR 0.5, 5000 steps)",
             ds,
             data_s + pset_s,
-            lambda: RegretLearner(mdp, policy_set=pset, learning_rate=0.5, n_steps=5000),
+            lambda: RegretLearner(mdp, **LEARNER_KW, policy_set=pset, learning_rate=0.5, n_steps=5000),
             ev,
             "H-regret-5000",
         ),
@@ -386,7 +397,7 @@ def bench_delivery_human(long: bool) -> list[Row]:
             "P_regret exact (ours: default)",
             ds,
             data_s,
-            lambda: ExactRegretLearner(mdp),
+            lambda: ExactRegretLearner(mdp, **LEARNER_KW),
             ev,
         ),
         run_unit(
@@ -394,11 +405,18 @@ def bench_delivery_human(long: bool) -> list[Row]:
             "P_Σr (LR 2, 1000 steps)",
             ds,
             data_s,
-            lambda: PartialReturnLearner(mdp, learning_rate=2.0, n_steps=1000),
+            lambda: PartialReturnLearner(mdp, **LEARNER_KW, learning_rate=2.0, n_steps=1000),
             ev,
             "H-pr-1000",
         ),
-        run_unit("delivery human", "P_Σr (ours: default)", ds, data_s, lambda: PartialReturnLearner(mdp), ev),
+        run_unit(
+            "delivery human",
+            "P_Σr (ours: default)",
+            ds,
+            data_s,
+            lambda: PartialReturnLearner(mdp, **LEARNER_KW),
+            ev,
+        ),
     ]
     if long:
         rows.append(
@@ -407,7 +425,7 @@ def bench_delivery_human(long: bool) -> list[Row]:
                 "P_Σr (LR 2, 30000 steps)",
                 ds,
                 data_s,
-                lambda: PartialReturnLearner(mdp, learning_rate=2.0, n_steps=30000),
+                lambda: PartialReturnLearner(mdp, **LEARNER_KW, learning_rate=2.0, n_steps=30000),
                 ev,
                 "H-pr-30000",
             )
@@ -427,8 +445,15 @@ def main(argv: list[str] | None = None) -> int:
         default=["mdp100-tabular", "mdp100-features", "delivery-human"],
     )
     parser.add_argument("--long", action="store_true", help="also the 30000-step P_Σr human run")
+    parser.add_argument(
+        "--gradient",
+        choices=["auto", "autograd"],
+        default="auto",
+        help="auto: the hand-derived gradients where a model has them; autograd: always autograd",
+    )
     parser.add_argument("--json", type=Path, default=None, help="write the rows as JSON")
     args = parser.parse_args(argv)
+    LEARNER_KW["gradient"] = args.gradient
     which = set(args.only)
     rows = bench_mdp100(args.sizes, which) if which & {"mdp100-tabular", "mdp100-features"} else []
     if "delivery-human" in which:
