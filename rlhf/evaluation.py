@@ -28,7 +28,7 @@ from rlhf.planning import (
     uniform_random_policy,
     value_iteration,
 )
-from rlhf.types import PolicyTable, RewardMDP, as_tabular_mdp
+from rlhf.types import MDPArrays, PolicyTable, RewardMatrix, RewardMDP, SparseTransitions, as_tabular_mdp
 
 __all__ = ["PolicyEvaluator"]
 
@@ -78,18 +78,20 @@ class PolicyEvaluator:
 
     @classmethod
     def from_mdp(
-        cls, mdp: RewardMDP, gamma: float = DEFAULT_GAMMA, tie_tol: float = GREEDY_TIE_TOL
+        cls, mdp: RewardMDP | MDPArrays, gamma: float = DEFAULT_GAMMA, tie_tol: float = GREEDY_TIE_TOL
     ) -> PolicyEvaluator:
-        """From any :class:`~rlhf.types.TabularMDP` with ``reward_weights`` (true reward ``φ̄ w``)."""
-        arrays = as_tabular_mdp(mdp)
-        return cls(
-            arrays.transition,
-            arrays.reward_matrix,
-            arrays.terminal_mask,
-            arrays.initial_state_dist,
-            gamma,
-            tie_tol,
-        )
+        """From any :class:`~rlhf.types.TabularMDP` that knows its true reward.
+
+        The reward is the MDP's ``reward_matrix`` where it declares one (:class:`~rlhf.types.RewardMatrix`),
+        else ``φ̄ w`` from its ``reward_weights``; the dynamics its ``transition_sparse`` where declared.
+        """
+        if isinstance(mdp, MDPArrays):
+            return cls(
+                mdp.transition, mdp.reward_matrix, mdp.terminal_mask, mdp.initial_state_dist, gamma, tie_tol
+            )
+        p = mdp.transition_sparse if isinstance(mdp, SparseTransitions) else mdp.transition_matrix
+        r = mdp.reward_matrix if isinstance(mdp, RewardMatrix) else as_tabular_mdp(mdp).reward_matrix
+        return cls(p, r, mdp.terminal_mask, mdp.initial_state_dist, gamma, tie_tol)
 
     def values(self, policy: NDArray[np.float64] | PolicyTable) -> NDArray[np.float64]:
         """``V^π (S,)`` under the true reward (exact)."""

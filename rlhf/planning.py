@@ -191,7 +191,7 @@ def _max_over_actions(q: NDArray[np.float64]) -> NDArray[np.float64]:
     return out
 
 
-def _greedy_actions(q: NDArray[np.float64]) -> NDArray[np.int64]:
+def _argmax_actions(q: NDArray[np.float64]) -> NDArray[np.int64]:
     """``argmax_a q[s, a]`` ``(S,)``, first index on ties (as ``np.argmax(q, axis=1)``)."""
     out: NDArray[np.int64] = np.ascontiguousarray(q.T).argmax(axis=0)
     return out
@@ -249,7 +249,7 @@ def warm_policy_iteration(
         v = _policy_values(transition, r, pi, terminal_mask, gamma)
         q = r + gamma * expected_next(transition, v)
         q[terminal_mask] = 0.0
-        best = _greedy_actions(q)
+        best = _argmax_actions(q)
         gain = q[states, best] - q[states, acts]
         residual = float(gain.max())
         improve = gain > 1e-12 * max(1.0, float(np.max(np.abs(q))))
@@ -295,7 +295,7 @@ def policy_iteration(
     r = check_reward(reward_matrix, s_count, a_count)
     term = check_terminal_mask(terminal_mask, s_count)
     if init_actions is None:
-        acts = _greedy_actions(r)
+        acts = _argmax_actions(r)
     else:
         acts = np.asarray(init_actions, dtype=np.int64)
         if acts.shape != (s_count,) or acts.min() < 0 or acts.max() >= a_count:
@@ -334,7 +334,7 @@ class _EarlyExactFinish:
         if n != self.check_at:
             return None
         self.check_at *= 2
-        greedy = _greedy_actions(q)
+        greedy = _argmax_actions(q)
         done = None
         if self.last_greedy is not None and np.array_equal(greedy, self.last_greedy):
             res = warm_policy_iteration(self.p, self.r, self.term, self.gamma, greedy, _EARLY_PI_ROUNDS)
@@ -440,7 +440,7 @@ def value_iteration(
     state = _sweep(p, r, term, gamma, tol, max_iter, exact)
     v, converged, residual = state.v, state.converged, state.residual
     if exact and gamma < 1.0 and np.isfinite(residual) and not state.finished:
-        res = warm_policy_iteration(p, r, term, gamma, _greedy_actions(state.q), _PI_ROUNDS)
+        res = warm_policy_iteration(p, r, term, gamma, _argmax_actions(state.q), _PI_ROUNDS)
         v, converged, residual = _max_over_actions(res.q_values), res.converged, res.residual
     q = r + gamma * expected_next(p, v)
     q[term] = 0.0

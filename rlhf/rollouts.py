@@ -28,7 +28,7 @@ On disk a :class:`RolloutSegments` or :class:`RolloutPreferences` is one ``.npz`
 
 Exact evaluation of a neural policy: :func:`project_policy` turns a ``predict``-able policy and the
 observation of every tabular state (:class:`TabularObservations`, e.g. ``DeliveryEnv``) into an
-``(S, A)`` table that :class:`rlhf.planning.PolicyEvaluator` scores (:func:`projected_scaled_return`).
+``(S, A)`` table that :class:`rlhf.evaluation.PolicyEvaluator` scores (:func:`projected_scaled_return`).
 """
 
 from __future__ import annotations
@@ -41,16 +41,18 @@ import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import Any, Literal, Protocol, cast, runtime_checkable
 
 import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
 from rlhf.datasets import PreferenceDataset, check_labels
+from rlhf.evaluation import PolicyEvaluator
 from rlhf.io import write_npz
-from rlhf.planning import DEFAULT_GAMMA, PolicyEvaluator
+from rlhf.planning import DEFAULT_GAMMA
 from rlhf.segments import DEFAULT_SEGMENT_LENGTH, Segments
+from rlhf.types import RewardMDP
 
 __all__ = [
     "SEGMENTS_FORMAT_VERSION",
@@ -1175,7 +1177,7 @@ def project_policy(
         batch_size: states per ``predict`` call.
 
     Returns:
-        ``(S, A)`` action probabilities (one-hot rows), ready for :class:`rlhf.planning.PolicyEvaluator`.
+        ``(S, A)`` action probabilities (one-hot rows), ready for :class:`rlhf.evaluation.PolicyEvaluator`.
     """
     _check_policy(policy)
     n_actions = _check_count("n_actions", n_actions)
@@ -1223,7 +1225,7 @@ def projected_scaled_return(
     Args:
         policy: anything with SB3's ``predict``.
         env: an env whose ``unwrapped`` gives ``state_observations`` (:class:`TabularObservations`) and
-            the arrays :meth:`rlhf.planning.PolicyEvaluator.from_mdp` reads (``DeliveryEnv`` does).
+            the arrays :meth:`rlhf.evaluation.PolicyEvaluator.from_mdp` reads (``DeliveryEnv`` does).
         gamma: evaluation discount.
         evaluator: a cached evaluator of the same MDP (saves one value iteration per call).
     """
@@ -1233,6 +1235,6 @@ def projected_scaled_return(
             f"projected_scaled_return: {type(base).__name__} gives no state_observations(), so the policy "
             "cannot be projected onto tabular states"
         )
-    ev = evaluator if evaluator is not None else PolicyEvaluator.from_mdp(base, gamma)
+    ev = evaluator if evaluator is not None else PolicyEvaluator.from_mdp(cast("RewardMDP", base), gamma)
     table = project_policy(policy, base, ev.n_actions, n_states=ev.n_states)
     return float(ev.scaled_return(table))

@@ -11,6 +11,7 @@ Protocol                      member                                      used f
 :class:`ExpectedFeatures`     ``expected_features`` ``(S, A, K)``           skip the dense φ
 :class:`TransitionFeatures`   ``features(s, a, s') -> (..., K)``            realised φ, no dense φ
 :class:`RewardWeights`        ``reward_weights`` ``(K,)``                   the true reward
+:class:`RewardMatrix`         ``reward_matrix`` ``(S, A)``                   the true reward, cheaply
 ============================  ==========================================  =====================
 
 :func:`as_tabular_mdp` reads an MDP once, validates it and returns the frozen :class:`MDPArrays`
@@ -34,6 +35,7 @@ __all__ = [
     "MDPArrays",
     "PolicyTable",
     "RewardMDP",
+    "RewardMatrix",
     "RewardWeights",
     "SparseTransitions",
     "TabularMDP",
@@ -108,6 +110,14 @@ class RewardWeights(Protocol):
 
     @property
     def reward_weights(self) -> NDArray[np.float64]: ...
+
+
+@runtime_checkable
+class RewardMatrix(Protocol):
+    """Optional: the true expected reward ``(S, A)`` ``E[φ(s, a, s')ᵀ w]`` (cheaper than the features)."""
+
+    @property
+    def reward_matrix(self) -> NDArray[np.float64]: ...
 
 
 @runtime_checkable

@@ -35,7 +35,9 @@ def test_the_pages_have_examples_with_outputs() -> None:
 
 
 @pytest.mark.parametrize(("where", "code", "expected"), examples(), ids=[e[0] for e in examples()])
-def test_doc_example_prints_its_output_block(where: str, code: str, expected: str, monkeypatch, tmp_path) -> None:
+def test_doc_example_prints_its_output_block(
+    where: str, code: str, expected: str, monkeypatch, tmp_path
+) -> None:
     monkeypatch.chdir(ROOT)
     monkeypatch.setenv("TMPDIR", str(tmp_path))
     buf = io.StringIO()

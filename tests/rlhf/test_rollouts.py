@@ -15,7 +15,8 @@ from hypothesis import strategies as st
 import delivery_env  # noqa: F401  (registers the ids)
 from delivery_env import Board, DeliveryEnv
 from rlhf.datasets import PreferenceDataset
-from rlhf.planning import PolicyEvaluator, max_entropy_optimal_policy, value_iteration
+from rlhf.evaluation import PolicyEvaluator
+from rlhf.planning import max_entropy_optimal_policy, value_iteration
 from rlhf.policies import TabularPolicy
 from rlhf.rollouts import (
     RolloutPreferences,
@@ -170,7 +171,7 @@ def test_policies_with_the_sb3_predict_contract() -> None:
     vi = value_iteration(u.transition_matrix, u.reward_matrix, u.terminal_mask, 0.999)
     greedy = TabularPolicy(max_entropy_optimal_policy(vi.q_values))
     trajs = collect_trajectories(env, greedy, 200, np.random.default_rng(0))
-    best = greedy.greedy_actions()
+    best = greedy.deterministic_actions()
     for t in trajs:
         np.testing.assert_array_equal(t.actions, best[t.states[:-1]])
     noisy = collect_trajectories(env, greedy, 500, np.random.default_rng(0), epsilon=0.5)
