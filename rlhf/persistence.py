@@ -17,20 +17,17 @@ what is wrong — never a pickle, zip or torch error.
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import secrets
 import shutil
 import warnings
-import zipfile
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
 from numpy.typing import NDArray
 
-from rlhf.io import atomic_open, write_json, write_npz
+from rlhf.io import atomic_open, read_json, read_npz, write_json, write_npz
 
 if TYPE_CHECKING:
     import torch
@@ -49,12 +46,6 @@ __all__ = [
 CONFIG_FILE = "config.json"
 ARRAYS_FILE = "arrays.npz"
 STATE_FILE = "model.pt"
-
-#: Largest array member (uncompressed bytes, as the zip directory declares it) :func:`read_arrays` reads.
-MAX_ARRAY_BYTES = 1 << 31
-
-#: Largest config.json read.
-MAX_CONFIG_BYTES = 1 << 20
 
 
 @contextlib.contextmanager
@@ -109,27 +100,17 @@ def write_folder(
 def read_config(
     path: str | os.PathLike[str], kind: str | Sequence[str], format_version: int
 ) -> dict[str, Any]:
-    """Read ``path/config.json`` and check its ``class`` (one of ``kind``) and ``format_version``.
+    """Read ``path/config.json`` (bounded, :func:`rlhf.io.read_json`) and check its ``class`` (one of
+    ``kind``) and ``format_version``.
 
     Raises:
-        ValueError: the file is missing, too large, not a JSON object, or of another class / version.
+        ValueError: the file is missing, too large or deep, not a JSON object, or of another class / version.
     """
     file = Path(path) / CONFIG_FILE
     kinds = (kind,) if isinstance(kind, str) else tuple(kind)
-    try:
-        if file.stat().st_size > MAX_CONFIG_BYTES:
-            raise ValueError(f"{file}: larger than {MAX_CONFIG_BYTES} bytes; not a saved config")
-        text = file.read_text(encoding="utf-8")
-    except OSError as e:
-        raise ValueError(f"{file}: cannot read the saved config ({e.strerror or e})") from None
-    except UnicodeDecodeError:
-        raise ValueError(f"{file}: not UTF-8 text; not a saved config") from None
-    try:
-        config = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{file}: not valid JSON (line {e.lineno}: {e.msg})") from None
-    except RecursionError:
-        raise ValueError(f"{file}: JSON nested too deeply; not a saved config") from None
+    if not file.is_file():
+        raise ValueError(f"{file}: cannot read the saved config (no such file)")
+    config = read_json(file)
     if not isinstance(config, dict):
         raise ValueError(f"{file}: expected a JSON object, got {type(config).__name__}")
     if config.get("class") not in kinds:
@@ -142,30 +123,18 @@ def read_config(
 
 
 def read_arrays(path: str | os.PathLike[str], names: Sequence[str]) -> dict[str, NDArray[Any]]:
-    """Read the arrays ``names`` from ``path/arrays.npz`` (no pickles, size-checked).
+    """Read the arrays ``names`` from ``path/arrays.npz`` with :func:`rlhf.io.read_npz` (no pickles,
+    bounded sizes, zip bombs refused).
 
     Raises:
-        ValueError: the file is missing or not an ``.npz`` archive, an array is missing, declares
-            more than :data:`MAX_ARRAY_BYTES`, holds objects, or cannot be read.
+        ValueError: the file is missing, not a plain ``.npz`` archive, or an array is missing.
     """
     file = Path(path) / ARRAYS_FILE
-    try:
-        with zipfile.ZipFile(file) as zf:
-            sizes = {info.filename: info.file_size for info in zf.infolist()}
-        for name in names:
-            size = sizes.get(f"{name}.npy")
-            if size is None:
-                raise ValueError(f"{file}: array {name!r} missing")
-            if size > MAX_ARRAY_BYTES:
-                raise ValueError(f"{file}: array {name!r} declares {size} bytes (limit {MAX_ARRAY_BYTES})")
-        with np.load(file, allow_pickle=False) as data:
-            return {name: np.array(data[name]) for name in names}
-    except ValueError as e:
-        if str(e).startswith(str(file)):
-            raise
-        raise ValueError(f"{file}: cannot read the arrays ({e})") from None
-    except Exception as e:  # zip, header and decompression errors of a corrupt or hostile file
-        raise ValueError(f"{file}: cannot read the arrays ({type(e).__name__}: {e})") from None
+    arrays = read_npz(file)
+    missing = [name for name in names if name not in arrays]
+    if missing:
+        raise ValueError(f"{file}: array {missing[0]!r} missing")
+    return {name: arrays[name] for name in names}
 
 
 def read_state_dict(path: str | os.PathLike[str], device: Any = "cpu") -> dict[str, torch.Tensor]:

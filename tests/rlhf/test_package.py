@@ -84,7 +84,8 @@ KNOWN_MDP_PROBING = {
     # `isinstance(mdp, SparseTransitions)` (rlhf.types), for that file's owner.
     "teachers.py": 'getattr(mdp, "transition_sparse", None)',
 }
-KNOWN_LONG_MODULES = {"rollouts.py", "teachers.py"}  # issue 10's, written in parallel: to be split there
+#: Written in parallel with this limit (issue 10: rollouts, teachers; issue 13: run folders): to be split there.
+KNOWN_LONG_MODULES = {"rollouts.py", "teachers.py", "experiments/runner.py"}
 
 
 def test_no_private_torch_or_numpy_calls_and_no_mdp_probing() -> None:

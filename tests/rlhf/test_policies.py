@@ -204,5 +204,5 @@ def test_policies_save_and_load_in_the_folder_format(tmp_path) -> None:
     with pytest.raises(ValueError, match="holds a 'TabularPolicy', expected GreedyAdvantagePolicy"):
         GreedyAdvantagePolicy.load(tmp_path / "p")
     (tmp_path / "p" / "arrays.npz").write_bytes(b"")
-    with pytest.raises(ValueError, match="cannot read the arrays"):
+    with pytest.raises(ValueError, match=r"arrays\.npz: empty file"):
         TabularPolicy.load(tmp_path / "p")

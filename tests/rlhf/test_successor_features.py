@@ -220,7 +220,7 @@ def test_policy_set_save_load(tmp_path, grid_policy_set) -> None:
     with pytest.raises(ValueError, match="holds a 'QLearning', expected PolicySet"):
         PolicySet.load(tmp_path / "bad")
     (path / "arrays.npz").write_bytes(b"PK\x03\x04 not a zip")
-    with pytest.raises(ValueError, match=r"arrays\.npz: cannot read the arrays"):
+    with pytest.raises(ValueError, match=r"arrays\.npz: (corrupt|not an \.npz)"):
         PolicySet.load(path)
 
 
