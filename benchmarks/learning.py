@@ -45,12 +45,23 @@ sys.path.insert(0, str(ROOT))
 
 from delivery_env import compile_board, delivery_task  # noqa: E402
 from delivery_env.board import Board  # noqa: E402
+from rlhf.evaluation import PolicyEvaluator  # noqa: E402
 from rlhf.labelers import make_synthetic_dataset  # noqa: E402
-from rlhf.learners import AdvantageLearner, PartialReturnLearner, PreferenceLearner, RegretLearner  # noqa: E402
-from rlhf.planning import PolicyEvaluator  # noqa: E402
+from rlhf.learners import (  # noqa: E402
+    AdvantageLearner,
+    ExactRegretLearner,
+    PartialReturnLearner,
+    PreferenceLearner,
+    RegretLearner,
+    RewardLearner,
+)
+from rlhf.models import LinearScore  # noqa: E402
 from rlhf.successor_features import generate_policy_set  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
+
+#: Extra constructor arguments of every learner (``--gradient autograd`` sets ``gradient="autograd"``).
+LEARNER_KW: dict[str, Any] = {}
 
 
 @dataclass
@@ -130,12 +141,13 @@ def print_row(r: Row) -> None:
     )
 
 
-def _evaluate(learner: PreferenceLearner, ev: PolicyEvaluator) -> dict[str, float]:
+def _evaluate(learner: PreferenceLearner[Any], ev: PolicyEvaluator) -> dict[str, float]:
     if isinstance(learner, AdvantageLearner):
         return {
             "greedy Â*": ev.scaled_return(learner.greedy_policy()),
-            "r̂=Â*": ev.scaled_return(learner.policy()),
+            "r̂=Â*": ev.scaled_return(learner.policy_from_advantage_as_reward()),
         }
+    assert isinstance(learner, RewardLearner)
     return {"r̂": ev.scaled_return(learner.policy())}
 
 
@@ -144,7 +156,7 @@ def run_unit(
     model: str,
     dataset: Any,
     data_s: float,
-    make: Callable[[], PreferenceLearner],
+    make: Callable[[], PreferenceLearner[Any]],
     ev: PolicyEvaluator,
     ref_key: str | None = None,
 ) -> Row:
@@ -172,9 +184,9 @@ def run_unit(
         sr,
         extra={"setup_s": t1 - t0, "learn_s": t2 - t1, "eval_s": t3 - t2, "data_s": data_s},
     )
-    if getattr(learner, "policy_set", None) is not None:
-        row.extra["n_policies"] = len(learner.policy_set)  # type: ignore[attr-defined]
-    if learner.features == "reward":
+    if isinstance(learner, RegretLearner):
+        row.extra["n_policies"] = len(learner.policy_set)
+    if isinstance(learner, RewardLearner) and isinstance(learner.reward_score, LinearScore):
         row.extra["weights"] = [round(float(w), 4) for w in learner.weights]
     if ref_key is not None:
         ref = REF[ref_key]
@@ -225,7 +237,7 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     "P_Σr → Â* (ref LR 2, 1000 steps)",
                     ds,
                     data_s,
-                    lambda: AdvantageLearner(mdp, learning_rate=2.0, n_steps=1000),
+                    lambda: AdvantageLearner(mdp, **LEARNER_KW, learning_rate=2.0, n_steps=1000),
                     ev,
                     ref_pr,
                 )
@@ -236,7 +248,7 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     "P_Σr → Â* (ours: default)",
                     ds,
                     data_s,
-                    lambda: AdvantageLearner(mdp),
+                    lambda: AdvantageLearner(mdp, **LEARNER_KW),
                     ev,
                     ref_pr,
                 )
@@ -247,7 +259,14 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     f"P_regret SF r̂ (LR 0.5, {rg_steps} steps)",
                     ds,
                     data_s + pset_s,
-                    partial(RegretLearner, mdp, features="tabular", policy_set=pset, n_steps=rg_steps),
+                    partial(
+                        RegretLearner,
+                        mdp,
+                        **LEARNER_KW,
+                        features="tabular",
+                        policy_set=pset,
+                        n_steps=rg_steps,
+                    ),
                     ev,
                     ref_rg,
                 )
@@ -261,6 +280,7 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     partial(
                         RegretLearner,
                         mdp,
+                        **LEARNER_KW,
                         features="tabular",
                         policy_set=pset,
                         n_steps=rg_steps,
@@ -276,7 +296,7 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     "P_regret SF r̂ (ours: default)",
                     ds,
                     data_s + pset_s,
-                    lambda: RegretLearner(mdp, features="tabular", policy_set=pset),
+                    lambda: RegretLearner(mdp, **LEARNER_KW, features="tabular", policy_set=pset),
                     ev,
                     ref_rg,
                 )
@@ -287,7 +307,7 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     "P_regret exact r̂ (ours: default)",
                     ds,
                     data_s,
-                    lambda: RegretLearner(mdp, features="tabular", method="exact"),
+                    lambda: ExactRegretLearner(mdp, **LEARNER_KW, features="tabular"),
                     ev,
                 )
             )
@@ -298,7 +318,7 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     "P_Σr r̂ (ours: default)",
                     ds,
                     data_s,
-                    lambda: PartialReturnLearner(mdp),
+                    lambda: PartialReturnLearner(mdp, **LEARNER_KW),
                     ev,
                 )
             )
@@ -308,7 +328,7 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     "P_regret SF r̂ (ours: default)",
                     ds,
                     data_s + pset_s,
-                    lambda: RegretLearner(mdp, policy_set=pset),
+                    lambda: RegretLearner(mdp, **LEARNER_KW, policy_set=pset),
                     ev,
                 )
             )
@@ -318,7 +338,7 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
                     "P_regret exact r̂ (ours: default)",
                     ds,
                     data_s,
-                    lambda: RegretLearner(mdp, method="exact"),
+                    lambda: ExactRegretLearner(mdp, **LEARNER_KW),
                     ev,
                 )
             )
@@ -359,7 +379,7 @@ def bench_delivery_human(long: bool) -> list[Row]:
             "P_regret SF (LR 0.5, 200 steps)",
             ds,
             data_s + pset_s,
-            lambda: RegretLearner(mdp, policy_set=pset, learning_rate=0.5, n_steps=200),
+            lambda: RegretLearner(mdp, **LEARNER_KW, policy_set=pset, learning_rate=0.5, n_steps=200),
             ev,
             "H-regret-200",
         ),
@@ -368,7 +388,7 @@ def bench_delivery_human(long: bool) -> list[Row]:
             "P_regret SF (LR 0.5, 5000 steps)",
             ds,
             data_s + pset_s,
-            lambda: RegretLearner(mdp, policy_set=pset, learning_rate=0.5, n_steps=5000),
+            lambda: RegretLearner(mdp, **LEARNER_KW, policy_set=pset, learning_rate=0.5, n_steps=5000),
             ev,
             "H-regret-5000",
         ),
@@ -377,7 +397,7 @@ def bench_delivery_human(long: bool) -> list[Row]:
             "P_regret exact (ours: default)",
             ds,
             data_s,
-            lambda: RegretLearner(mdp, method="exact"),
+            lambda: ExactRegretLearner(mdp, **LEARNER_KW),
             ev,
         ),
         run_unit(
@@ -385,11 +405,18 @@ def bench_delivery_human(long: bool) -> list[Row]:
             "P_Σr (LR 2, 1000 steps)",
             ds,
             data_s,
-            lambda: PartialReturnLearner(mdp, learning_rate=2.0, n_steps=1000),
+            lambda: PartialReturnLearner(mdp, **LEARNER_KW, learning_rate=2.0, n_steps=1000),
             ev,
             "H-pr-1000",
         ),
-        run_unit("delivery human", "P_Σr (ours: default)", ds, data_s, lambda: PartialReturnLearner(mdp), ev),
+        run_unit(
+            "delivery human",
+            "P_Σr (ours: default)",
+            ds,
+            data_s,
+            lambda: PartialReturnLearner(mdp, **LEARNER_KW),
+            ev,
+        ),
     ]
     if long:
         rows.append(
@@ -398,7 +425,7 @@ def bench_delivery_human(long: bool) -> list[Row]:
                 "P_Σr (LR 2, 30000 steps)",
                 ds,
                 data_s,
-                lambda: PartialReturnLearner(mdp, learning_rate=2.0, n_steps=30000),
+                lambda: PartialReturnLearner(mdp, **LEARNER_KW, learning_rate=2.0, n_steps=30000),
                 ev,
                 "H-pr-30000",
             )
@@ -418,8 +445,15 @@ def main(argv: list[str] | None = None) -> int:
         default=["mdp100-tabular", "mdp100-features", "delivery-human"],
     )
     parser.add_argument("--long", action="store_true", help="also the 30000-step P_Σr human run")
+    parser.add_argument(
+        "--gradient",
+        choices=["auto", "autograd"],
+        default="auto",
+        help="auto: the hand-derived gradients where a model has them; autograd: always autograd",
+    )
     parser.add_argument("--json", type=Path, default=None, help="write the rows as JSON")
     args = parser.parse_args(argv)
+    LEARNER_KW["gradient"] = args.gradient
     which = set(args.only)
     rows = bench_mdp100(args.sizes, which) if which & {"mdp100-tabular", "mdp100-features"} else []
     if "delivery-human" in which:
