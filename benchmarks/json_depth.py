@@ -1,4 +1,4 @@
-"""Time to refuse hostile JSON request bodies: ``elicitation.bounded_json.loads_bounded`` (what the
+"""Time to refuse hostile JSON request bodies: :func:`rlhf.io.loads_json` on the body's bytes (what the
 elicitation server runs on every JSON body) on bodies of ``--sizes`` bytes.
 
     python benchmarks/json_depth.py                      # this checkout
@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CHILD = """
 import sys, time
 sys.path.insert(0, sys.argv[1])
-from elicitation.bounded_json import loads_bounded
+from rlhf.io import loads_json
 kind, n = sys.argv[2], int(sys.argv[3])
 unit = {"escaped-quotes": b'\\\\"', "quote-backslash": b'"\\\\', "strings": b'"ab", '}[kind]
 body = (b'"' if kind == "escaped-quotes" else b"[" if kind == "strings" else b"") + unit * (n // len(unit))
@@ -31,7 +31,7 @@ if kind == "strings":
     body = body[:-2] + b"]"
 t0 = time.perf_counter()
 try:
-    loads_bounded(body, max_depth=64, max_bytes=len(body))
+    loads_json(body, "the body", max_chars=len(body), max_depth=64)
     outcome = "parsed"
 except ValueError as e:
     outcome = str(e)[:60]

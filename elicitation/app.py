@@ -47,7 +47,6 @@ from markupsafe import Markup
 from werkzeug.exceptions import HTTPException
 
 from elicitation import store
-from elicitation.bounded_json import loads_bounded
 from elicitation.check import QUESTIONS, grade
 from elicitation.conditions import (
     CHOICE_LABELS,
@@ -64,6 +63,7 @@ from elicitation.ratelimit import RateLimiter, retry_after_header
 from elicitation.server import redact
 from elicitation.store import Refused
 from elicitation.svg import board_svg, legend_icon
+from rlhf.io import loads_json
 
 DEFAULT_MAX_CONTENT_LENGTH = 16 * 1024
 """Largest accepted request body (bytes); larger ones get 413."""
@@ -275,14 +275,18 @@ def _json_body(*, empty_ok: bool = False) -> dict[str, Any]:
     raw = request.get_data(cache=True)
     if empty_ok and not raw.strip():
         return {}
+    # The body is at most MAX_CONTENT_LENGTH bytes (413 beyond, see _guard), so at most as many characters.
     try:
-        data = loads_bounded(
-            raw, max_depth=MAX_JSON_DEPTH, max_bytes=int(_app().config["MAX_CONTENT_LENGTH"])
+        data = loads_json(
+            raw,
+            "the request body",
+            max_chars=int(_app().config["MAX_CONTENT_LENGTH"]),
+            max_depth=MAX_JSON_DEPTH,
         )
     except ValueError as e:
-        raise Refused(400, f"the body must be a JSON object: {e}") from None
+        raise Refused(400, str(e)) from None
     if not isinstance(data, dict):
-        raise Refused(400, f"the body must be a JSON object, got a JSON {type(data).__name__}")
+        raise Refused(400, f"the request body: expected a JSON object, got a JSON {type(data).__name__}")
     return data
 
 

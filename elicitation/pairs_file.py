@@ -87,12 +87,9 @@ def read_pair_segments(
     meta = arrays["metadata"]
     if meta.shape != (1,) or meta.dtype.kind != "U":
         raise _fail(p, f"metadata must be one JSON string, got {meta.dtype} {meta.shape}")
-    try:
-        metadata = loads_json(
-            str(meta[0]), "metadata", max_chars=MAX_METADATA_CHARS, max_depth=MAX_METADATA_DEPTH
-        )
-    except ValueError as e:
-        raise _fail(p, str(e)) from None
+    metadata = loads_json(
+        str(meta[0]), f"{p}: metadata", max_chars=MAX_METADATA_CHARS, max_depth=MAX_METADATA_DEPTH
+    )
     if not isinstance(metadata, dict):
         raise _fail(p, f"metadata must be a JSON object, got {type(metadata).__name__}")
     segs = {}

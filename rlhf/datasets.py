@@ -239,16 +239,8 @@ class PreferenceDataset:
             raise ValueError(
                 f"{path}: metadata must be one JSON string, got {meta_arr.dtype} {meta_arr.shape}"
             )
-        try:
-            text = str(meta_arr[0])
-        except (ValueError, UnicodeError):
-            raise ValueError(f"{path}: metadata is not valid text (invalid code points)") from None
-        try:
-            metadata = loads_json(text, "metadata")
-        except ValueError as e:
-            raise ValueError(
-                f"{path}: {str(e).replace('metadata: not valid JSON', 'metadata is not valid JSON')}"
-            ) from None
+        # str() cannot fail: read_npz has refused values that are not code points.
+        metadata = loads_json(str(meta_arr[0]), f"{path}: metadata")
         if not isinstance(metadata, dict):
             raise ValueError(f"{path}: metadata must be a JSON object, got {type(metadata).__name__}")
         ids = {}

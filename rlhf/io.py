@@ -163,11 +163,17 @@ def _check_dtype(dtype: np.dtype, where: str, kinds: frozenset[str]) -> None:
     if dtype.kind not in kinds:
         raise ValueError(f"{where}: dtype {dtype} refused; expected a plain {_describe_kinds(kinds)} array")
     if dtype.itemsize == 0:
-        raise ValueError(f"{where}: zero-size dtype {dtype} refused")
+        raise ValueError(
+            f"{where}: zero-size dtype {dtype} refused; expected a plain {_describe_kinds(kinds)} array"
+        )
 
 
 def _bad_header(where: str, text: str) -> ValueError:
-    return ValueError(f"{where}: corrupt .npy header (bad .npy header: {text})")
+    return ValueError(f"{where}: bad .npy header ({text})")
+
+
+def _truncated_header(where: str) -> ValueError:
+    return ValueError(f"{where}: truncated .npy file (it ends before its header is complete)")
 
 
 def _read_header(f: IO[bytes], where: str, limits: ReadLimits) -> tuple[tuple[int, ...], bool, np.dtype]:
@@ -176,30 +182,30 @@ def _read_header(f: IO[bytes], where: str, limits: ReadLimits) -> tuple[tuple[in
 
     magic = f.read(len(_NPY_MAGIC))
     if magic != _NPY_MAGIC:
+        if _NPY_MAGIC.startswith(magic):
+            raise _truncated_header(where)
         raise ValueError(
-            f"{where}: not a .npy file (bad header: corrupt or truncated, no .npy header: expected the "
-            f"magic {_NPY_MAGIC!r}, got {magic[:8]!r})"
+            f"{where}: not a .npy file (expected the magic {_NPY_MAGIC!r}, it starts with {magic!r})"
         )
     version = f.read(2)
     if len(version) != 2:
-        raise ValueError(f"{where}: corrupt or truncated .npy file (ends inside the header)")
+        raise _truncated_header(where)
     readers = {(1, 0): npy.read_array_header_1_0, (2, 0): npy.read_array_header_2_0}
     if (version[0], version[1]) not in readers:
-        raise ValueError(
-            f"{where}: bad .npy header (.npy format version {version[0]}.{version[1]} refused, "
-            "expected 1.0 or 2.0)"
-        )
+        raise _bad_header(where, f"format version {version[0]}.{version[1]}, expected 1.0 or 2.0")
     try:
         shape, fortran, dtype = readers[version[0], version[1]](f, max_header_size=limits.max_header_bytes)
     except ValueError as e:
         text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         if "max_header_size" in text or "Header info length" in text:
-            text = f"header longer than {limits.max_header_bytes} bytes"
-        elif text.startswith("EOF"):
-            raise ValueError(f"{where}: corrupt or truncated .npy file (ends inside the header)") from None
+            raise ValueError(
+                f"{where}: .npy header longer than the {limits.max_header_bytes:,}-byte limit"
+            ) from None
+        if text.startswith("EOF"):
+            raise _truncated_header(where) from None
         raise _bad_header(where, text[:200]) from None
     except (SyntaxError, TypeError, MemoryError, RecursionError, OverflowError) as e:
-        raise _bad_header(where, type(e).__name__) from None
+        raise _bad_header(where, f"unparsable: {type(e).__name__}") from None
     return tuple(int(n) for n in shape), bool(fortran), np.dtype(dtype)
 
 
@@ -220,26 +226,20 @@ def _read_array(
         raise _bad_header(where, f"negative dimension in shape {shape}")
     count = math.prod(shape)
     nbytes = count * dtype.itemsize
+    declared = f"header declares shape {shape} of {dtype} ({nbytes:,} bytes)"
     if nbytes > limits.max_array_bytes and limits.max_array_bytes < limits.max_total_bytes:
         raise ValueError(
-            f"{where}: header declares shape {shape} of {dtype} ({nbytes:,} bytes), more than the "
-            f"{limits.max_array_bytes:,}-byte limit of one array (none of the data it announces is read)"
+            f"{where}: {declared}, more than the {limits.max_array_bytes:,}-byte limit of one array"
         )
     held = available - header_bytes
     if nbytes > held:
-        raise ValueError(
-            f"{where}: corrupt or truncated .npy file (truncated: it claims {nbytes} bytes of data but "
-            f"holds {held}+ bytes)"
-        )
+        raise _truncated_data(where, nbytes, f"it holds {held:,}")
     if nbytes < held:
-        raise ValueError(
-            f"{where}: corrupt or truncated .npy file (has extra data after the array: its header "
-            f"announces {nbytes} bytes of data, it holds {held})"
-        )
+        raise _extra_data(where, nbytes, f"it holds {held:,}")
     if nbytes > budget[0]:
         raise ValueError(
-            f"{where}: header declares {nbytes:,} bytes, which with the arrays before it is more than the "
-            f"limit of {limits.max_total_bytes:,} bytes for all arrays of one file"
+            f"{where}: {declared}, more than the {budget[0]:,} bytes left of the "
+            f"{limits.max_total_bytes:,}-byte limit of all arrays together"
         )
     budget[0] -= nbytes
     flat = np.empty(count, dtype=dtype)
@@ -248,15 +248,10 @@ def _read_array(
     while pos < nbytes:
         got = f.readinto(raw[pos : pos + _CHUNK])  # type: ignore[attr-defined]
         if not got:
-            raise ValueError(
-                f"{where}: corrupt or truncated .npy file (the header declares {nbytes:,} bytes of data, "
-                f"it ends after {pos:,})"
-            )
+            raise _truncated_data(where, nbytes, f"it ends after {pos:,}")
         pos += got
     if f.read(1):
-        raise ValueError(
-            f"{where}: corrupt .npy file (extra data after the {nbytes:,} bytes its header declares)"
-        )
+        raise _extra_data(where, nbytes, "more follow")
     if dtype.kind == "b":
         flat = flat.view(np.uint8) != 0  # any nonzero byte is True, as numpy's own casts read it
     elif not dtype.isnative:
@@ -264,8 +259,21 @@ def _read_array(
     if dtype.kind == "U" and count:
         codes = flat.view(np.uint32)
         if int(codes.max()) > 0x10FFFF:  # not a code point: str() of it would fail inside CPython
-            raise ValueError(f"{where}: str array holds {int(codes.max()):#x}, not a Unicode code point")
+            raise ValueError(
+                f"{where}: str array holds {int(codes.max()):#x}, not a Unicode code point (expected at "
+                "most 0x10ffff)"
+            )
     return flat.reshape(shape, order="F" if fortran else "C")
+
+
+def _truncated_data(where: str, nbytes: int, found: str) -> ValueError:
+    return ValueError(f"{where}: truncated .npy data (the header declares {nbytes:,} bytes, {found})")
+
+
+def _extra_data(where: str, nbytes: int, found: str) -> ValueError:
+    return ValueError(
+        f"{where}: extra bytes after the .npy data (the header declares {nbytes:,} bytes, {found})"
+    )
 
 
 def _open_regular(path: Path, expected: str, limits: ReadLimits) -> tuple[IO[bytes], int]:
@@ -289,7 +297,8 @@ def _open_regular(path: Path, expected: str, limits: ReadLimits) -> tuple[IO[byt
             raise ValueError(f"{path}: empty file, expected {expected}")
         if limits.max_file_bytes is not None and st.st_size > limits.max_file_bytes:
             raise ValueError(
-                f"{path}: {st.st_size:,} bytes, more than the {limits.max_file_bytes:,}-byte limit of one file"
+                f"{path}: {st.st_size:,} bytes on disk, more than the {limits.max_file_bytes:,}-byte limit "
+                "of one file"
             )
         return os.fdopen(fd, "rb"), st.st_size
     except BaseException:
@@ -357,9 +366,12 @@ def read_npz(
             f.seek(0)
         except OSError as e:
             raise ValueError(f"{path}: cannot read ({e.strerror or e})") from None
+        if magic == _NPY_MAGIC[:4]:
+            raise ValueError(f"{path}: not an .npz archive (it is a single .npy array)")
         if magic not in (_ZIP_MAGIC, _EMPTY_ZIP_MAGIC):
-            what = "a single .npy array" if magic == _NPY_MAGIC[:4] else "unknown content"
-            raise ValueError(f"{path}: not an .npz archive ({what})")
+            raise ValueError(
+                f"{path}: not an .npz archive (expected a zip archive, it starts with {magic!r})"
+            )
         try:
             zf = zipfile.ZipFile(f)
         except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, NotImplementedError) as e:
@@ -377,36 +389,32 @@ def _read_members(
     out: dict[str, NDArray] = {}
     infos = zf.infolist()
     if len(infos) > limits.max_members:
-        raise ValueError(f"{path}: {len(infos)} members, more than the limit of {limits.max_members}")
+        raise ValueError(f"{path}: {len(infos)} members, more than the limit of {limits.max_members:,}")
     declared = 0
     for info in infos:
         where = f"{path}: member {info.filename!r}"
         if info.is_dir() or not info.filename.endswith(".npy"):
-            raise ValueError(f"{where}: not a .npy array (expected <key>.npy members only)")
+            raise ValueError(f"{where}: not a .npy member (expected only members named <key>.npy)")
         if info.flag_bits & 0x1:
-            raise ValueError(f"{where}: encrypted members are refused")
+            raise ValueError(f"{where}: encrypted member refused (expected plain zip members)")
         if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
             raise ValueError(
                 f"{where}: compression method {info.compress_type} refused (expected stored or deflated)"
             )
         key = info.filename[: -len(".npy")]
         if key in out:
-            raise ValueError(
-                f"{where}: appears twice in the archive (several members named {info.filename!r}: a "
-                "tampered file)"
-            )
+            raise ValueError(f"{where}: appears more than once (expected each member name once)")
         out[key] = np.empty(0)  # placeholder: marks the name as seen
         declared += info.file_size
         if info.file_size > limits.max_array_bytes + limits.max_header_bytes + 16:
             raise ValueError(
-                f"{where}: declares {info.file_size:,} bytes uncompressed, more than the "
-                f"{limits.max_array_bytes:,}-byte limit of one array (it inflates to {info.file_size} "
-                f"bytes from {info.compress_size:,})"
+                f"{where}: the zip directory declares {info.file_size:,} bytes uncompressed, more than "
+                f"the {limits.max_array_bytes:,}-byte limit of one array"
             )
         if declared > limits.max_total_bytes + len(infos) * (limits.max_header_bytes + 16):
             raise ValueError(
-                f"{where}: the members declare {declared:,} bytes uncompressed in all, more than the "
-                f"{limits.max_total_bytes:,}-byte limit of one file"
+                f"{where}: the zip directory declares {declared:,} bytes uncompressed for the members up to "
+                f"this one, more than the {limits.max_total_bytes:,}-byte limit of all arrays together"
             )
         if (
             info.compress_type == zipfile.ZIP_DEFLATED
@@ -427,7 +435,7 @@ def _read_members(
         except ValueError:
             raise
         except (zipfile.BadZipFile, zlib.error, EOFError, OSError, RuntimeError, NotImplementedError) as e:
-            raise ValueError(f"{where}: corrupt or truncated .npz file ({type(e).__name__}: {e})") from None
+            raise ValueError(f"{where}: corrupt or truncated member ({type(e).__name__}: {e})") from None
         out[info.filename[: -len(".npy")]] = arr
     return out
 
@@ -440,8 +448,8 @@ def _read_member(
     arr = _read_array(counting, where, limits, kinds, size, budget)  # type: ignore[arg-type]
     if counting.count != size:
         raise ValueError(
-            f"{where}: corrupt .npz member (the zip directory declares {size:,} bytes, the member holds "
-            f"{counting.count:,})"
+            f"{where}: corrupt or truncated member (the zip directory declares {size:,} bytes, "
+            f"{counting.count:,} were read)"
         )
     return arr
 
@@ -527,33 +535,50 @@ MAX_JSON_DEPTH = 64
 
 
 def loads_json(
-    text: str, where: str, *, max_chars: int = MAX_JSON_CHARS, max_depth: int = MAX_JSON_DEPTH
+    data: str | bytes, where: str, *, max_chars: int = MAX_JSON_CHARS, max_depth: int = MAX_JSON_DEPTH
 ) -> Any:
-    """``json.loads`` with the size and nesting depth bounded first (no ``RecursionError``, no giant
-    parse), NaN/Infinity refused.
+    """``json.loads`` of JSON text (or of its UTF-8 bytes) from others, with the size and nesting depth
+    bounded first (no ``RecursionError``, no giant parse); NaN and Infinity are refused.
+
+    Bytes longer than ``max_chars`` characters can take in UTF-8 (4 bytes each) are refused before
+    they are decoded.
 
     Raises:
         ValueError: naming ``where`` and what was wrong.
     """
-    if not isinstance(text, str):
-        raise ValueError(f"{where}: expected JSON text, got {type(text).__name__}")
-    if len(text) > max_chars:
+    if isinstance(data, bytes):
+        if len(data) > 4 * max_chars:
+            raise _json_too_large(where, len(data), max_chars)
+        try:
+            data = data.decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise ValueError(f"{where}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+    if not isinstance(data, str):
+        raise ValueError(f"{where}: expected JSON text, got {type(data).__name__}")
+    if len(data) > max_chars:
         raise ValueError(
-            f"{where}: JSON text of {len(text):,} characters, more than the limit of {max_chars:,}"
+            f"{where}: JSON text of {len(data):,} characters, more than the limit of {max_chars:,}"
         )
-    depth = json_depth(text)
+    depth = json_depth(data)
     if depth > max_depth:
         raise ValueError(f"{where}: JSON nested {depth} levels deep, more than the limit of {max_depth}")
 
     def refuse(token: str) -> Any:
-        raise ValueError(f"{token} is not valid JSON")
+        raise ValueError(f"{token} is not a JSON number")
 
     try:
-        return json.loads(text, parse_constant=refuse)
+        return json.loads(data, parse_constant=refuse)
     except json.JSONDecodeError as e:
         raise ValueError(f"{where}: not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
     except (ValueError, RecursionError) as e:
         raise ValueError(f"{where}: not valid JSON ({e})") from None
+
+
+def _json_too_large(where: str, nbytes: int, max_chars: int) -> ValueError:
+    return ValueError(
+        f"{where}: {nbytes:,} bytes, more than JSON text within the limit of {max_chars:,} characters "
+        "can take"
+    )
 
 
 _JSON_STRING = re.compile(r'"(?:(?=([^"\\]+))\1|\\.)*(")?', re.DOTALL)
@@ -590,12 +615,8 @@ def read_json(
     try:
         size = path.stat().st_size
         if size > 4 * max_chars:
-            raise ValueError(
-                f"{path}: {size:,} bytes, more than a JSON file of {max_chars:,} characters can be"
-            )
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as e:
-        raise ValueError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+            raise _json_too_large(str(path), size, max_chars)
+        data = path.read_bytes()
     except OSError as e:
         raise ValueError(f"{path}: cannot read ({e.strerror or e})") from None
-    return loads_json(text, str(path), max_chars=max_chars, max_depth=max_depth)
+    return loads_json(data, str(path), max_chars=max_chars, max_depth=max_depth)

@@ -729,10 +729,7 @@ class RolloutSegments:
 def _metadata_from(arr: NDArray[Any], path: Path) -> dict[str, Any]:
     if arr.shape != (1,) or arr.dtype.kind != "U":
         raise ValueError(f"{path}: metadata must be one JSON string, got {arr.dtype} {arr.shape}")
-    try:
-        meta = loads_json(str(arr[0]), "metadata")
-    except ValueError as e:
-        raise ValueError(f"{path}: metadata is not valid JSON ({e})") from None
+    meta = loads_json(str(arr[0]), f"{path}: metadata")
     if not isinstance(meta, dict):
         raise ValueError(f"{path}: metadata must be a JSON object, got {type(meta).__name__}")
     return meta

@@ -219,8 +219,12 @@ BIG = 2**63 + 5
 CASES: list[Case] = [
     # ---- not an archive, broken archives
     Case("empty file", N_(b""), r"x\.npz: empty file"),
-    Case("text", N_(b"hello, not numpy"), r"x\.npz: not an \.npz archive \(unknown content\)"),
-    Case("single npy", N_(npy(np.zeros(3))), r"not an \.npz archive \(a single \.npy array\)"),
+    Case(
+        "text",
+        N_(b"hello, not numpy"),
+        r"x\.npz: not an \.npz archive \(expected a zip archive, it starts with b'hell'\)",
+    ),
+    Case("single npy", N_(npy(np.zeros(3))), r"not an \.npz archive \(it is a single \.npy array\)"),
     Case("truncated zip", N_(lambda: valid_npz()[: len(valid_npz()) // 2]), r"corrupt or truncated \.npz"),
     Case(
         "zeroed zip body",
@@ -237,14 +241,14 @@ CASES: list[Case] = [
     Case(
         "duplicate member",
         N_(lambda: npz(extra=[("labels.npy", GOOD)])),
-        r"member 'labels\.npy': appears twice",
+        r"member 'labels\.npy': appears more than once",
     ),
     Case(
         "member without .npy name",
         N_(lambda: npz(extra=[("labels", GOOD)])),
-        r"member 'labels': not a \.npy array",
+        r"member 'labels': not a \.npy member \(expected only members named <key>\.npy\)",
     ),
-    Case("directory member", N_(lambda: npz(extra=[("sub/", b"")])), r"member 'sub/': not a \.npy array"),
+    Case("directory member", N_(lambda: npz(extra=[("sub/", b"")])), r"member 'sub/': not a \.npy member"),
     Case(
         "encrypted member",
         N_(lambda: patch_zip(valid_npz(), "labels.npy", flag_bits=1)),
@@ -263,7 +267,7 @@ CASES: list[Case] = [
                 )
             )(valid_npz())
         ),
-        r"member 'labels\.npy': corrupt or truncated \.npz file \(BadZipFile",
+        r"member 'labels\.npy': corrupt or truncated member \(BadZipFile: Bad CRC-32",
     ),
     Case(
         "deflate bomb (ratio)",
@@ -293,54 +297,69 @@ CASES: list[Case] = [
                 file_size=400 << 20,
             )
         ),
-        r"declare .* bytes uncompressed in all",
+        r"member 'labels\.npy': the zip directory declares 1,258,292,552 bytes uncompressed for the members "
+        r"up to this one, more than the 1,073,741,824-byte limit of all arrays together",
     ),
     # ---- members that are not real .npy arrays
     Case(
         "member without npy magic",
         N_(lambda: npz(labels=b"\x01\x02 raw float bytes " * 8)),
-        r"member 'labels\.npy': not a \.npy file \(bad header",
+        r"member 'labels\.npy': not a \.npy file \(expected the magic .*, it starts with b'\\x01\\x02 raw'\)",
     ),
     Case(
-        "magic only", N_(lambda: npz(labels=MAGIC)), r"member 'labels\.npy': corrupt or truncated \.npy file"
+        "magic only",
+        N_(lambda: npz(labels=MAGIC)),
+        r"member 'labels\.npy': truncated \.npy file \(it ends before its header is complete\)",
     ),
     Case(
         "npy version 9.9",
         N_(lambda: npz(labels=npy_raw(hdr("<f8", "(20,)"), version=(9, 9)))),
-        r"format version 9\.9 refused",
+        r"bad \.npy header \(format version 9\.9, expected 1\.0 or 2\.0\)",
     ),
     Case(
         "npy version 3.0",
         N_(lambda: npz(labels=npy_raw(hdr("<f8", "(20,)"), version=(3, 0)))),
-        r"format version 3\.0 refused",
+        r"bad \.npy header \(format version 3\.0, expected 1\.0 or 2\.0\)",
     ),
     Case(
         "header too long",
         N_(lambda: npz(labels=npy_raw("{" + " " * 20000 + "}", version=(2, 0)))),
-        r"header longer than 10000 bytes",
+        r"\.npy header longer than the 10,000-byte limit",
     ),
     Case(
         "header not a dict",
         N_(lambda: npz(labels=npy_raw("[1, 2, 3]"))),
-        r"member 'labels\.npy': corrupt \.npy header",
+        r"member 'labels\.npy': bad \.npy header \(",
     ),
     Case(
         "header code",
         N_(lambda: npz(labels=npy_raw("__import__('os').system('true')"))),
-        r"corrupt \.npy header",
-    ),
-    Case("header keys missing", N_(lambda: npz(labels=npy_raw("{'descr': '<f8'}"))), r"corrupt \.npy header"),
-    Case(
-        "header negative shape", N_(lambda: npz(labels=npy_raw(hdr("<f8", "(-5,)")))), r"corrupt \.npy header"
+        r"member 'labels\.npy': bad \.npy header \(",
     ),
     Case(
-        "header float shape", N_(lambda: npz(labels=npy_raw(hdr("<f8", "(2.5,)")))), r"corrupt \.npy header"
+        "header keys missing",
+        N_(lambda: npz(labels=npy_raw("{'descr': '<f8'}"))),
+        r"member 'labels\.npy': bad \.npy header \(",
     ),
-    Case("header bad descr", N_(lambda: npz(labels=npy_raw(hdr("<q9", "(20,)")))), r"corrupt \.npy header"),
+    Case(
+        "header negative shape",
+        N_(lambda: npz(labels=npy_raw(hdr("<f8", "(-5,)")))),
+        r"bad \.npy header \(negative dimension in shape \(-5,\)\)",
+    ),
+    Case(
+        "header float shape",
+        N_(lambda: npz(labels=npy_raw(hdr("<f8", "(2.5,)")))),
+        r"member 'labels\.npy': bad \.npy header \(",
+    ),
+    Case(
+        "header bad descr",
+        N_(lambda: npz(labels=npy_raw(hdr("<q9", "(20,)")))),
+        r"member 'labels\.npy': bad \.npy header \(",
+    ),
     Case(
         "header nested shape",
         N_(lambda: npz(labels=npy_raw(hdr("<f8", "(" * 300 + ")" * 300)))),
-        r"corrupt \.npy header",
+        r"member 'labels\.npy': bad \.npy header \(",
     ),
     Case(
         "object dtype header",
@@ -383,12 +402,12 @@ CASES: list[Case] = [
     Case(
         "truncated data",
         N_(lambda: npz(labels=npy(BASE.labels)[:-40])),
-        r"corrupt or truncated \.npy file \(truncated",
+        r"member 'labels\.npy': truncated \.npy data \(the header declares 160 bytes, it holds 120\)",
     ),
     Case(
         "trailing data",
         N_(lambda: npz(labels=npy(BASE.labels) + b"extra")),
-        r"has extra data after the array",
+        r"extra bytes after the \.npy data \(the header declares 160 bytes, it holds 165\)",
     ),
     # ---- content: keys and format version
     *[
@@ -413,7 +432,9 @@ CASES: list[Case] = [
     ),
     # ---- metadata
     Case(
-        "metadata not JSON", N_(lambda: npz(metadata=np.array(["{not json"]))), r"metadata is not valid JSON"
+        "metadata not JSON",
+        N_(lambda: npz(metadata=np.array(["{not json"]))),
+        r"metadata: not valid JSON \(Expecting property name",
     ),
     Case(
         "metadata 100,000 brackets",
@@ -443,7 +464,7 @@ CASES: list[Case] = [
     Case(
         "metadata NaN",
         N_(lambda: npz(metadata=np.array(['{"a": NaN}']))),
-        r"metadata is not valid JSON \(NaN is not valid JSON\)",
+        r"metadata: not valid JSON \(NaN is not a JSON number\)",
     ),
     Case(
         "metadata two strings",
@@ -454,7 +475,7 @@ CASES: list[Case] = [
     Case(
         "metadata bad code point",
         N_(lambda: npz(metadata=npy_raw(hdr("<U1", "(1,)"), struct.pack("<I", 0x110000)))),
-        r"metadata",
+        r"member 'metadata\.npy': str array holds 0x110000, not a Unicode code point",
     ),
     # ---- segment ids: dtypes and ranges, checked in their own dtype
     Case(
@@ -691,22 +712,22 @@ CASES: list[Case] = [
     Case(
         "human pairs truncated",
         H_(pairs=npy(human_pairs())[:-20]),
-        r"segment_pairs\.npy: corrupt or truncated \.npy file \(truncated",
+        r"segment_pairs\.npy: truncated \.npy data \(the header declares 2,560 bytes, it holds 2,540\)",
     ),
     Case(
         "human pairs trailing data",
         H_(pairs=npy(human_pairs()) + b"\x00" * 8),
-        r"segment_pairs\.npy: corrupt or truncated \.npy file \(has extra data",
+        r"segment_pairs\.npy: extra bytes after the \.npy data \(the header declares 2,560 bytes, it holds 2,568\)",
     ),
     Case(
         "human pairs header too long",
         H_(pairs=npy_raw("{" + " " * 70000 + "}", version=(2, 0))),
-        r"header longer than 10000 bytes",
+        r"\.npy header longer than the 10,000-byte limit",
     ),
     Case(
         "human pairs npy 3.0",
         H_(pairs=npy_raw(hdr("<i8", "(20, 2, 4, 2)"), version=(3, 0))),
-        r"format version 3\.0 refused",
+        r"bad \.npy header \(format version 3\.0, expected 1\.0 or 2\.0\)",
     ),
     Case(
         "human pairs object header",
@@ -864,7 +885,7 @@ def test_small_bombs_are_bounded_by_their_declared_size(tmp_path: Path) -> None:
     """Under the ratio floor a member may compress well, but is read only up to its declared size."""
     path = tmp_path / "small.npz"
     path.write_bytes(deflate_bomb(8 << 20, header_shape=(N,)))  # header: 20 labels, data: 8 MiB
-    with pytest.raises(ValueError, match="extra data after the array"):
+    with pytest.raises(ValueError, match=r"member 'labels\.npy': extra bytes after the \.npy data"):
         PreferenceDataset.load(path)
 
 

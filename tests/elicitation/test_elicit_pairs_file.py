@@ -189,25 +189,49 @@ HOSTILE: list[tuple[str, Callable[[Path], Path], str]] = [
     ("a single .npy", lambda p: (p.write_bytes(npy(STATES)), p)[1], "a single .npy array"),
     ("text", lambda p: (p.write_text("first,second\n1,2\n"), p)[1], "not an .npz archive"),
     ("a truncated archive", _truncated, "corrupt or truncated"),
-    ("a member without the .npy header", _npz(labels=b"plain bytes, no header"), "no .npy header"),
-    ("a header claiming 2**37 float64 labels", _npz(labels=header_only("<f8", (2**37,))), "announces"),
-    ("a header claiming 2**62 states", _npz(first_states=header_only("<i8", (2**31, 2**31))), "announces"),
-    ("a negative dimension", _npz(labels=header_only("<f8", (-5,))), "bad"),
-    ("a 200 kB header", _huge_header, "bad .npy header"),
+    (
+        "a member without the .npy header",
+        _npz(labels=b"plain bytes, no header"),
+        "member 'labels.npy': not a .npy file",
+    ),
+    (
+        "a header claiming 2**37 float64 labels",
+        _npz(labels=header_only("<f8", (2**37,))),
+        "(1,099,511,627,776 bytes), more than the 134,217,728-byte limit of one array",
+    ),
+    (
+        "a header claiming 2**62 states",
+        _npz(first_states=header_only("<i8", (2**31, 2**31))),
+        "more than the 134,217,728-byte limit of one array",
+    ),
+    ("a negative dimension", _npz(labels=header_only("<f8", (-5,))), "bad .npy header (negative dimension"),
+    ("a 200 kB header", _huge_header, ".npy header longer than the 10,000-byte limit"),
     ("a 500-deep nested header", _nested_header, "bad .npy header"),
-    ("an .npy of format 9.0", _npz(labels=b"\x93NUMPY\x09\x00" + b"\x00" * 64), "bad .npy header"),
+    (
+        "an .npy of format 9.0",
+        _npz(labels=b"\x93NUMPY\x09\x00" + b"\x00" * 64),
+        "format version 9.0, expected",
+    ),
     (
         "pickled objects",
         _npz(labels=npy(np.array([{"a": 1}, None], dtype=object), allow_pickle=True)),
         "pickle",
     ),
     ("a structured dtype", _npz(labels=np.zeros(2, dtype=[("a", "<f8")])), "structured"),
-    ("a deflate bomb (declared 2 GiB)", _bomb_declared, "inflates to 2147483648 bytes"),
-    ("a deflate bomb (lies about its size)", _bomb_lying, "Bad CRC-32"),
-    ("a CRC mismatch", _crc, "corrupt"),
+    (
+        "a deflate bomb (declared 2 GiB)",
+        _bomb_declared,
+        "the zip directory declares 2,147,483,648 bytes uncompressed",
+    ),
+    (
+        "a deflate bomb (lies about its size)",
+        _bomb_lying,
+        "corrupt or truncated member (BadZipFile: Bad CRC-32",
+    ),
+    ("a CRC mismatch", _crc, "corrupt or truncated member (BadZipFile"),
     ("an encrypted member", _encrypted, "encrypted"),
-    ("duplicate member names", _duplicate, "several members named 'first_states.npy'"),
-    ("100 extra members", _many, "members"),
+    ("duplicate member names", _duplicate, "member 'first_states.npy': appears more than once"),
+    ("100 extra members", _many, "107 members, more than the limit of 64"),
     ("a bzip2 member", lambda p: write_zip(p, members(), zipfile.ZIP_BZIP2), "compression method 12"),
     (
         "uint64 states of 2**63 + 5",
@@ -255,16 +279,24 @@ HOSTILE: list[tuple[str, Callable[[Path], Path], str]] = [
     (
         "100,000 nested brackets in the metadata",
         _npz(metadata=np.array(["[" * 100_000 + "]" * 100_000])),
-        "nested 100000 levels",
+        "metadata: JSON nested 100000 levels deep, more than the limit of 64",
     ),
-    ("metadata that is not JSON", _npz(metadata=np.array(["{not json"])), "not valid JSON"),
+    ("metadata that is not JSON", _npz(metadata=np.array(["{not json"])), "metadata: not valid JSON"),
     ("metadata that is a list", _npz(metadata=np.array(["[1, 2]"])), "JSON object"),
     ("metadata as bytes", _npz(metadata=np.array([b"{}"])), "one JSON string"),
     ("no labels", _npz(labels=None), "missing keys ['labels']"),
     ("format_version 2", _npz(format_version=np.array(2)), "unsupported format_version 2"),
     ("a float format_version", _npz(format_version=np.array(1.0)), "integer scalar"),
-    ("data shorter than its header", _npz(labels=header_only("<f8", (2,)) + b"\x00" * 8), "holds 8+ bytes"),
-    ("data longer than its header", _npz(labels=npy(np.zeros(2)) + b"\x00" * 8), "announces 16"),
+    (
+        "data shorter than its header",
+        _npz(labels=header_only("<f8", (2,)) + b"\x00" * 8),
+        "truncated .npy data (the header declares 16 bytes, it holds 8)",
+    ),
+    (
+        "data longer than its header",
+        _npz(labels=npy(np.zeros(2)) + b"\x00" * 8),
+        "extra bytes after the .npy data (the header declares 16 bytes, it holds 24)",
+    ),
     (
         "a path that teleports",
         _npz(first_states=np.array([[88, 0, 1, 2], [87, 86, 87, 88]])),
@@ -334,6 +366,6 @@ def test_the_lying_bomb_is_refused_without_inflating_it(tmp_path):
     with zipfile.ZipFile(path) as zf, zf.open("labels.npy") as f:
         with pytest.raises(zipfile.BadZipFile):
             f.read()  # zipfile stops at the declared size and fails the CRC check
-    with pytest.raises(ValueError, match="corrupt"):
+    with pytest.raises(ValueError, match=r"member 'labels\.npy': corrupt or truncated member \(BadZipFile"):
         PairPool.from_dataset(path)
     assert len(zlib.compress(bytes(20_000_000))) < 100_000

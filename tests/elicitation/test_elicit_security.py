@@ -14,10 +14,10 @@ from elicit_helpers import TOKEN, count, rows
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from elicitation.bounded_json import loads_bounded, nesting_depth
 from elicitation.links import ExportLinks
 from elicitation.ratelimit import RateLimiter, retry_after_header
 from elicitation.server import redact
+from rlhf.io import json_depth, loads_json
 
 # --------------------------------------------------------------------------- answers in order
 
@@ -341,29 +341,35 @@ def _depth(v) -> int:
 @given(json_values)
 def test_nesting_depth_is_exact_for_json_and_ignores_brackets_in_strings(value):
     text = json.dumps(value)
-    assert nesting_depth(text) == _depth(value)
-    assert loads_bounded(text, max_depth=_depth(value), max_bytes=10**6) == value
+    assert json_depth(text) == _depth(value)
+    assert loads_json(text, "body", max_chars=10**6, max_depth=_depth(value)) == value
+    assert loads_json(text.encode(), "body", max_chars=10**6, max_depth=_depth(value)) == value
     if _depth(value) > 0:
-        with pytest.raises(ValueError, match="nested"):
-            loads_bounded(text, max_depth=_depth(value) - 1, max_bytes=10**6)
+        with pytest.raises(ValueError, match=rf"^body: JSON nested {_depth(value)} levels deep"):
+            loads_json(text.encode(), "body", max_chars=10**6, max_depth=_depth(value) - 1)
 
 
 @pytest.mark.parametrize(
-    "data, max_bytes, message",
+    "data, max_chars, message",
     [
-        (b"[" * 100_000, 10**6, "nested 100000 levels"),
-        (b"[" * 100_000, 1000, "100000 bytes, more than the 1000"),
-        (b'"[[[[' + b"[" * 50, 1000, "nested 54 levels"),  # an unterminated string's brackets count
-        (b"\xff", 1000, "UTF-8"),
-        (b"[NaN]", 1000, "not valid JSON"),
-        (b"[Infinity]", 1000, "not valid JSON"),
-        (b"{", 1000, "not valid JSON"),
-        (b"1" * 5000, 10**6, "not valid JSON"),  # an integer longer than Python converts
+        (b"[" * 100_000, 10**6, r"JSON nested 100000 levels deep, more than the limit of 10$"),
+        (b"[" * 100_000, 1000, r"100,000 bytes, more than JSON text within the limit of 1,000 characters"),
+        (b"[" * 2000, 1000, r"JSON text of 2,000 characters, more than the limit of 1,000$"),
+        (
+            b'"[[[[' + b"[" * 50,
+            1000,
+            r"JSON nested 54 levels deep",
+        ),  # an unterminated string's brackets count
+        (b"\xff", 1000, r"not UTF-8 text \(invalid start byte at byte 0\)$"),
+        (b"[NaN]", 1000, r"not valid JSON \(NaN is not a JSON number\)$"),
+        (b"[Infinity]", 1000, r"not valid JSON \(Infinity is not a JSON number\)$"),
+        (b"{", 1000, r"not valid JSON \(Expecting property name .* at line 1 column 2\)$"),
+        (b"1" * 5000, 10**6, r"not valid JSON \(Exceeds the limit"),  # an integer longer than Python converts
     ],
 )
-def test_loads_bounded_refuses_with_one_line(data, max_bytes, message):
-    with pytest.raises(ValueError, match=message) as e:
-        loads_bounded(data, max_depth=10, max_bytes=max_bytes)
+def test_loads_json_refuses_request_bodies_with_one_line(data, max_chars, message):
+    with pytest.raises(ValueError, match="^body: " + message) as e:
+        loads_json(data, "body", max_chars=max_chars, max_depth=10)
     assert "\n" not in str(e.value)
 
 

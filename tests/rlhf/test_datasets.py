@@ -180,7 +180,7 @@ def _write_npz(path: Path, **overrides: object) -> Path:
         ),
         ({"labels": np.array([0.0, np.nan, 1.0, 0.5])}, "row 1 is nan"),
         ({"labels": np.zeros(3)}, "expected 4 labels"),
-        ({"metadata": np.array(["{not json"])}, "metadata is not valid JSON"),
+        ({"metadata": np.array(["{not json"])}, r"metadata: not valid JSON \(Expecting property name"),
         ({"metadata": np.array(["[1, 2]"])}, "metadata must be a JSON object"),
         ({"metadata": np.array([1.0])}, "metadata must be one JSON string"),
     ],
@@ -220,12 +220,12 @@ def test_load_refuses_pickles_and_broken_files(tmp_path: Path) -> None:
     npy = tmp_path / "array.npz"
     with open(npy, "wb") as f:
         np.save(f, np.zeros(3))
-    with pytest.raises(ValueError, match=r"not an \.npz archive \(a single \.npy array\)"):
+    with pytest.raises(ValueError, match=r"not an \.npz archive \(it is a single \.npy array\)"):
         PreferenceDataset.load(npy)
 
     text = tmp_path / "text.npz"
     text.write_text("hello")
-    with pytest.raises(ValueError, match=r"text\.npz: not an \.npz archive"):
+    with pytest.raises(ValueError, match=r"text\.npz: not an \.npz archive \(expected a zip archive"):
         PreferenceDataset.load(text)
 
     with pytest.raises(FileNotFoundError, match=r"missing\.npz"):

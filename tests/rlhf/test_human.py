@@ -232,7 +232,10 @@ def test_refuses_broken_files(tmp_path: Path) -> None:
     np.save(y, GOOD_Y)
     data = p.read_bytes()
     p.write_bytes(data[: len(data) - 20])
-    with pytest.raises(ValueError, match=r"segment_pairs\.npy: corrupt or truncated"):
+    with pytest.raises(
+        ValueError,
+        match=r"segment_pairs\.npy: truncated \.npy data \(the header declares 384 bytes, it holds 364\)",
+    ):
         load_human_condition(folder, "Test", MDP, SHAPE)
 
     p.write_bytes(b"garbage that is not numpy")

@@ -104,10 +104,22 @@ def test_json_bounds() -> None:
     loads_json("[" * 64 + "]" * 64, "m")
     with pytest.raises(ValueError, match="more than the limit of 10"):
         loads_json('"' + "x" * 20 + '"', "m", max_chars=10)
-    with pytest.raises(ValueError, match="Infinity is not valid JSON"):
+    with pytest.raises(ValueError, match=r"m: not valid JSON \(Infinity is not a JSON number\)"):
         loads_json("[Infinity]", "m")
     with pytest.raises(ValueError, match=r"m: not valid JSON \(Expecting value at line 1 column 1\)"):
         loads_json("", "m")
+
+
+def test_json_bytes_are_bounded_before_decoding() -> None:
+    assert loads_json('{"é": [1]}'.encode(), "m") == {"é": [1]}
+    with pytest.raises(
+        ValueError, match=r"^m: 41 bytes, more than JSON text within the limit of 10 characters"
+    ):
+        loads_json(b" " * 41, "m", max_chars=10)
+    with pytest.raises(ValueError, match=r"^m: JSON text of 11 characters, more than the limit of 10$"):
+        loads_json(b" " * 11, "m", max_chars=10)
+    with pytest.raises(ValueError, match=r"^m: not UTF-8 text \(invalid start byte at byte 1\)$"):
+        loads_json(b"[\xff]", "m")
 
 
 def test_read_json(tmp_path: Path) -> None:
@@ -115,8 +127,11 @@ def test_read_json(tmp_path: Path) -> None:
     p.write_text('{"x": 1}')
     assert read_json(p) == {"x": 1}
     p.write_bytes(b"\xff\xfe")
-    with pytest.raises(ValueError, match=r"c\.json: not UTF-8 text"):
+    with pytest.raises(ValueError, match=r"c\.json: not UTF-8 text \(invalid start byte at byte 0\)$"):
         read_json(p)
+    p.write_text("[" + " " * 50 + "]")
+    with pytest.raises(ValueError, match=r"c\.json: 52 bytes, more than JSON text within the limit of 10 "):
+        read_json(p, max_chars=10)
     with pytest.raises(ValueError, match=r"nope\.json: cannot read"):
         read_json(tmp_path / "nope.json")
 
@@ -152,6 +167,25 @@ def test_read_npy_and_npz_round_trip_and_limits(tmp_path: Path) -> None:
         ReadLimits(max_members=0)
 
 
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        (b"\x93NUM", r"truncated \.npy file \(it ends before its header is complete\)"),
+        (b"\x93NUMPY\x01", r"truncated \.npy file \(it ends before its header is complete\)"),
+        (
+            b"hello, not numpy",
+            r"not a \.npy file \(expected the magic b'\\x93NUMPY', it starts with b'hello,'\)",
+        ),
+        (b"PK\x05\x06" + bytes(18), r"not a \.npy file \(it is a zip archive, e\.g\. an \.npz\)"),
+    ],
+)
+def test_read_npy_names_what_the_file_starts_with(tmp_path: Path, content: bytes, message: str) -> None:
+    path = tmp_path / "a.npy"
+    path.write_bytes(content)
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: {message}$"):
+        read_npy(path)
+
+
 # --------------------------------------------------------------------------- what the readers open
 
 from rlhf.io import first_out_of_range, json_default  # noqa: E402
@@ -184,7 +218,7 @@ def test_readers_open_only_regular_files_within_the_size_limit(tmp_path: Path, r
     size = good.stat().st_size
     assert len(np.atleast_1d(reader(good, limits=ReadLimits(max_file_bytes=size)))) > 0
     with pytest.raises(
-        ValueError, match=rf"{size:,} bytes, more than the {size - 1:,}-byte limit of one file"
+        ValueError, match=rf"{size:,} bytes on disk, more than the {size - 1:,}-byte limit of one file"
     ):
         reader(good, limits=ReadLimits(max_file_bytes=size - 1))
     for bad in (0, -1, True, 1.5):

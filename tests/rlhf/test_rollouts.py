@@ -292,8 +292,11 @@ def test_hostile_files_are_one_clear_error(tmp_path: Path) -> None:
         "text": (tmp_path / "t.npz", "not an .npz archive"),
         "truncated": (tmp_path / "tr.npz", "corrupt or truncated"),
         "pickle": (_npz(tmp_path / "p.npz", x=np.array([{"a": 1}], dtype=object)), "pickled objects"),
-        "lying header": (lying, r"claims 1099511627776 bytes of data but holds"),
-        "raw member": (raw, "corrupt or truncated"),
+        "lying header": (
+            lying,
+            r"member 'labels\.npy': truncated \.npy data \(the header declares 1,099,511,627,776 bytes, it holds 8\)",
+        ),
+        "raw member": (raw, r"member 'x\.npy': not a \.npy file \(expected the magic"),
         "no version": (_npz(tmp_path / "v.npz", x=np.zeros(2)), "missing key 'format_version'"),
         "future version": (
             _npz(tmp_path / "f.npz", **{**arrays, "format_version": np.array(9)}),
@@ -305,7 +308,7 @@ def test_hostile_files_are_one_clear_error(tmp_path: Path) -> None:
         ),
         "deep metadata": (
             _npz(tmp_path / "d.npz", **{**arrays, "metadata": np.array([deep])}),
-            "metadata is not valid JSON",
+            "metadata: JSON nested 100000 levels deep, more than the limit of 64",
         ),
         "broken invariant": (
             _npz(tmp_path / "b.npz", **{**arrays, "rewards": arrays["rewards"] + np.inf}),
@@ -318,7 +321,9 @@ def test_hostile_files_are_one_clear_error(tmp_path: Path) -> None:
         with pytest.raises(ValueError, match=message) as info:
             RolloutSegments.load(path)
         assert str(path) in str(info.value), name
-    with pytest.raises(ValueError, match="more than the limit of 10"):
+    with pytest.raises(
+        ValueError, match=r"more than the \d+ bytes left of the 10-byte limit of all arrays together"
+    ):
         RolloutSegments.load(good, max_bytes=10)
     with pytest.raises(FileNotFoundError):
         RolloutSegments.load(tmp_path / "nothing.npz")
