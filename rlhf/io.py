@@ -156,16 +156,13 @@ def _describe_kinds(kinds: frozenset[str]) -> str:
 def _check_dtype(dtype: np.dtype, where: str, kinds: frozenset[str]) -> None:
     if dtype.hasobject:
         raise ValueError(f"{where}: contains pickled objects, which are refused (allow_pickle=False)")
+    expected = f"expected a plain {_describe_kinds(kinds)} array"
     if dtype.fields is not None or dtype.subdtype is not None:
-        raise ValueError(
-            f"{where}: structured dtype {dtype} refused; expected a plain {_describe_kinds(kinds)} array"
-        )
+        raise ValueError(f"{where}: structured dtype {dtype} refused; {expected}")
     if dtype.kind not in kinds:
-        raise ValueError(f"{where}: dtype {dtype} refused; expected a plain {_describe_kinds(kinds)} array")
+        raise ValueError(f"{where}: dtype {dtype} refused; {expected}")
     if dtype.itemsize == 0:
-        raise ValueError(
-            f"{where}: zero-size dtype {dtype} refused; expected a plain {_describe_kinds(kinds)} array"
-        )
+        raise ValueError(f"{where}: zero-size dtype {dtype} refused; {expected}")
 
 
 def _bad_header(where: str, text: str) -> ValueError:
@@ -233,9 +230,9 @@ def _read_array(
         )
     held = available - header_bytes
     if nbytes > held:
-        raise _truncated_data(where, nbytes, f"it holds {held:,}")
+        raise _data_error(where, "truncated .npy data", nbytes, f"it holds {held:,}")
     if nbytes < held:
-        raise _extra_data(where, nbytes, f"it holds {held:,}")
+        raise _data_error(where, "extra bytes after the .npy data", nbytes, f"it holds {held:,}")
     if nbytes > budget[0]:
         raise ValueError(
             f"{where}: {declared}, more than the {budget[0]:,} bytes left of the "
@@ -248,10 +245,10 @@ def _read_array(
     while pos < nbytes:
         got = f.readinto(raw[pos : pos + _CHUNK])  # type: ignore[attr-defined]
         if not got:
-            raise _truncated_data(where, nbytes, f"it ends after {pos:,}")
+            raise _data_error(where, "truncated .npy data", nbytes, f"it ends after {pos:,}")
         pos += got
     if f.read(1):
-        raise _extra_data(where, nbytes, "more follow")
+        raise _data_error(where, "extra bytes after the .npy data", nbytes, "more follow")
     if dtype.kind == "b":
         flat = flat.view(np.uint8) != 0  # any nonzero byte is True, as numpy's own casts read it
     elif not dtype.isnative:
@@ -266,14 +263,8 @@ def _read_array(
     return flat.reshape(shape, order="F" if fortran else "C")
 
 
-def _truncated_data(where: str, nbytes: int, found: str) -> ValueError:
-    return ValueError(f"{where}: truncated .npy data (the header declares {nbytes:,} bytes, {found})")
-
-
-def _extra_data(where: str, nbytes: int, found: str) -> ValueError:
-    return ValueError(
-        f"{where}: extra bytes after the .npy data (the header declares {nbytes:,} bytes, {found})"
-    )
+def _data_error(where: str, problem: str, nbytes: int, found: str) -> ValueError:
+    return ValueError(f"{where}: {problem} (the header declares {nbytes:,} bytes, {found})")
 
 
 def _open_regular(path: Path, expected: str, limits: ReadLimits) -> tuple[IO[bytes], int]:
@@ -430,28 +421,15 @@ def _read_members(
     for info in infos:
         where = f"{path}: member {info.filename!r}"
         try:
-            with zf.open(info) as member:
-                arr = _read_member(member, where, limits, kinds, info.file_size, budget)
+            with zf.open(info) as member:  # not seekable: _CountingReader gives the position
+                stream: Any = _CountingReader(member)
+                arr = _read_array(stream, where, limits, kinds, info.file_size, budget)
         except ValueError:
             raise
         except (zipfile.BadZipFile, zlib.error, EOFError, OSError, RuntimeError, NotImplementedError) as e:
             raise ValueError(f"{where}: corrupt or truncated member ({type(e).__name__}: {e})") from None
         out[info.filename[: -len(".npy")]] = arr
     return out
-
-
-def _read_member(
-    member: IO[bytes], where: str, limits: ReadLimits, kinds: frozenset[str], size: int, budget: list[int]
-) -> NDArray:
-    # A zip member stream is not seekable: count the header bytes as they are read.
-    counting = _CountingReader(member)
-    arr = _read_array(counting, where, limits, kinds, size, budget)  # type: ignore[arg-type]
-    if counting.count != size:
-        raise ValueError(
-            f"{where}: corrupt or truncated member (the zip directory declares {size:,} bytes, "
-            f"{counting.count:,} were read)"
-        )
-    return arr
 
 
 class _CountingReader:
@@ -537,11 +515,9 @@ MAX_JSON_DEPTH = 64
 def loads_json(
     data: str | bytes, where: str, *, max_chars: int = MAX_JSON_CHARS, max_depth: int = MAX_JSON_DEPTH
 ) -> Any:
-    """``json.loads`` of JSON text (or of its UTF-8 bytes) from others, with the size and nesting depth
-    bounded first (no ``RecursionError``, no giant parse); NaN and Infinity are refused.
-
-    Bytes longer than ``max_chars`` characters can take in UTF-8 (4 bytes each) are refused before
-    they are decoded.
+    """``json.loads`` of JSON text (or its UTF-8 bytes, refused undecoded beyond ``4 * max_chars``) from
+    others, size and nesting depth bounded first (no ``RecursionError``, no giant parse); NaN and
+    Infinity are refused.
 
     Raises:
         ValueError: naming ``where`` and what was wrong.

@@ -245,7 +245,12 @@ CLI_BAD_CASES = [
         "contains no preference pairs",
     ),
     ("pickled", _human(y=np.array([None] * 12, dtype=object)), "_Y.npy", "contains pickled objects"),
-    ("truncated", _human(raw_pairs=_truncated_npy()), "segment_pairs.npy", "corrupt or truncated"),
+    (
+        "truncated",
+        _human(raw_pairs=_truncated_npy()),
+        "segment_pairs.npy",
+        r"truncated \.npy data \(the header declares",
+    ),
     ("missing Y", _human(y=None), "segment_pairs.npy", "has no matching segment_pairs/Y partner file"),
     (
         "fewer than folds",
