@@ -8,19 +8,22 @@ worker process:
   (board codes + reward weights, :func:`delivery_env.generator.load_reference_mdp`);
 * ``{"source": "delivery", "name": "delivery_task"}`` — the thesis' 10 × 10 delivery task.
 
-Built MDPs and their :class:`~rlhf.evaluation.PolicyEvaluator` are cached per process (cells of one
-worker often share an MDP).
+:class:`DeliveryDomain` (:data:`DELIVERY`) builds them for :mod:`rlhf.experiments`, which caches
+the MDPs, their evaluators and policy sets per process.
 """
 
 from __future__ import annotations
 
-import functools
-import json
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
+
+import gymnasium as gym
 
 from delivery_env import DeliveryMDP, compile_board, delivery_task
-from rlhf.evaluation import PolicyEvaluator
+from rlhf.datasets import PreferenceDataset
+from rlhf.experiments.domain import build_mdp
 
 SHARED_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 """``../shared/data`` beside the repository (reference MDPs, human data)."""
@@ -55,63 +58,51 @@ def delivery_spec() -> dict[str, Any]:
     return {"source": "delivery", "name": "delivery_task"}
 
 
-def _freeze(spec: Mapping[str, Any]) -> str:
-    return json.dumps(dict(spec), sort_keys=True)
+@dataclass(frozen=True)
+class DeliveryDomain:
+    """The delivery domain for :mod:`rlhf.experiments`: MDPs, environments and human data of specs.
+
+    Meets :class:`rlhf.experiments.domain.EnvironmentDomain` and
+    :class:`rlhf.experiments.human_partitions.HumanDataDomain`; picklable (cells run in workers).
+    """
+
+    def mdp(self, spec: Mapping[str, Any]) -> DeliveryMDP:
+        """The compiled MDP of a spec (``ValueError`` for an unknown source)."""
+        from delivery_env.generator import generate_random_board, load_reference_mdp
+
+        source = spec.get("source")
+        if source == "generator":
+            return generate_random_board(int(spec["seed"])).compile()
+        if source == "file":
+            return load_reference_mdp(spec["path"]).compile()
+        if source == "delivery":
+            return compile_board(delivery_task())
+        raise ValueError(
+            f"MDP spec {dict(spec)!r}: unknown source {source!r}; expected generator, file or delivery"
+        )
+
+    def env(self, spec: Mapping[str, Any], max_episode_steps: int) -> gym.Env[Any, Any]:
+        """A :class:`delivery_env.DeliveryEnv` of the spec's board and reward, episodes capped."""
+        from gymnasium.wrappers import TimeLimit
+
+        from delivery_env.env import DeliveryEnv
+
+        mdp = build_mdp(self, spec)
+        assert isinstance(mdp, DeliveryMDP)
+        return TimeLimit(DeliveryEnv(board=mdp.board, reward_weights=mdp.reward_weights), max_episode_steps)
+
+    def human_mdp_spec(self) -> dict[str, Any]:
+        """The published human data were collected on the thesis' delivery task."""
+        return delivery_spec()
+
+    def human_dataset(self, folder: str, condition: str) -> PreferenceDataset:
+        """All pairs of one condition of the published human format in ``folder``."""
+        from rlhf.human import load_human_condition
+
+        mdp = build_mdp(self, delivery_spec())
+        assert isinstance(mdp, DeliveryMDP)
+        return load_human_condition(folder, condition, mdp, mdp.shape)
 
 
-@functools.lru_cache(maxsize=64)
-def _build(frozen: str) -> DeliveryMDP:
-    from delivery_env.generator import generate_random_board, load_reference_mdp
-
-    spec = json.loads(frozen)
-    source = spec.get("source")
-    if source == "generator":
-        return generate_random_board(int(spec["seed"])).compile()
-    if source == "file":
-        return load_reference_mdp(spec["path"]).compile()
-    if source == "delivery":
-        return compile_board(delivery_task())
-    raise ValueError(f"MDP spec {spec!r}: unknown source {source!r}; expected generator, file or delivery")
-
-
-def build_mdp(spec: Mapping[str, Any]) -> DeliveryMDP:
-    """The compiled MDP of a spec (cached per process)."""
-    return _build(_freeze(spec))
-
-
-@functools.lru_cache(maxsize=64)
-def _evaluator(frozen: str, gamma: float) -> PolicyEvaluator:
-    return PolicyEvaluator.from_mdp(_build(frozen), gamma=gamma)
-
-
-def evaluator_for(spec: Mapping[str, Any], gamma: float = 0.999) -> PolicyEvaluator:
-    """The true-reward :class:`PolicyEvaluator` of a spec's MDP (cached per process)."""
-    return _evaluator(_freeze(spec), float(gamma))
-
-
-@functools.lru_cache(maxsize=64)
-def _policy_set(frozen: str, gamma: float, n_policies: int) -> Any:
-    import numpy as np
-
-    from rlhf.successor_features import generate_policy_set
-    from rlhf_commands._learn import stable_seed
-
-    mdp = _build(frozen)
-    rng = np.random.default_rng(stable_seed("policy_set", json.loads(frozen), gamma, n_policies))
-    # Dense transitions for small boards, as the learners use (much faster planning), CSR otherwise.
-    transition = mdp.transition_matrix if mdp.n_states <= 1500 else mdp.transition_sparse
-    return generate_policy_set(
-        transition,
-        mdp.expected_features,
-        mdp.terminal_mask,
-        mdp.reward_weights,
-        rng,
-        n_policies=n_policies,
-        gamma=gamma,
-    )
-
-
-def policy_set_for(spec: Mapping[str, Any], gamma: float = 0.999, n_policies: int = 100) -> Any:
-    """The regret model's policy set Π of a spec's MDP (REFERENCE A4: random reward weights, the true
-    optimal policy excluded), seeded by the spec, so every cell on one MDP uses the same Π (cached)."""
-    return _policy_set(_freeze(spec), float(gamma), int(n_policies))
+DELIVERY = DeliveryDomain()
+"""The domain the experiment commands run on."""

@@ -26,23 +26,23 @@ from typing import Any
 
 import numpy as np
 
-from rlhf.experiments.stats import summarize_scaled_returns, wilcoxon_paired
+from rlhf.experiments.absorbing import ABSORBING_ARMS, ABSORBING_USES, group_arms, summarize_absorbing
+from rlhf.experiments.advantage_cells import advantage_compute_seconds
 from rlhf.plotting import pyplot, save_figure
-from rlhf_commands._advantage_cells import (
+from rlhf_commands._advantage import (
+    ADVANTAGE_CELL,
     USE_LABELS,
     AdvantageArgs,
-    advantage_compute_seconds,
-    fmt_p,
     resolve_advantage_run,
-    run_advantage_cell,
     run_and_report,
 )
+from rlhf_commands._flags import fmt_p
 
 QUICK_N_MDPS = 3
 QUICK_SIZES: tuple[int, ...] = (1000,)
 QUICK_N_STEPS = 200
-ARMS: dict[str, bool] = {"with_absorbing": True, "without_absorbing": False}
-USES: tuple[str, ...] = ("greedy_advantage", "advantage_as_reward")
+ARMS = ABSORBING_ARMS
+USES = ABSORBING_USES
 
 
 @dataclass
@@ -56,99 +56,12 @@ class Args(AdvantageArgs):
     """A small version for tests and CI: 3 MDPs, 1000 pairs, noiseless labels, 200 learner steps."""
 
 
-def _group(
-    cells: list[dict[str, Any]], results: list[dict[str, Any]]
-) -> dict[tuple, dict[str, dict[str, Any]]]:
-    """``{(labels, size): {arm: {mdp_name: result}}}``."""
-    groups: dict[tuple, dict[str, dict[str, Any]]] = {}
-    for cell, res in zip(cells, results):
-        arm = "with_absorbing" if cell["include_absorbing"] else "without_absorbing"
-        g = groups.setdefault((cell["labels"], cell["size"]), {a: {} for a in ARMS})
-        g[arm][cell["mdp"]["name"]] = res
-    return groups
-
-
-def _max_summary(values: np.ndarray) -> dict[str, float]:
-    return {
-        "n_states": int(values.size),
-        "mean": float(values.mean()),
-        "median": float(np.median(values)),
-        "mean_abs": float(np.abs(values).mean()),
-        "std": float(values.std()),
-        "fraction_within_1": float(np.mean(np.abs(values) <= 1.0)),
-        "min": float(values.min()),
-        "max": float(values.max()),
-    }
-
-
-def summarize(
-    cells: list[dict[str, Any]], results: list[dict[str, Any]], specs: list[dict[str, Any]]
-) -> dict[str, Any]:
-    """results.json content: per (labels, size) group and pooled over sizes per label kind."""
-    names = [s["name"] for s in specs]
-    groups = _group(cells, results)
-    out_groups: list[dict[str, Any]] = []
-    pooled: dict[str, dict[str, list[float]]] = {}
-    for (labels, size), arms in sorted(groups.items()):
-        entry: dict[str, Any] = {"labels": labels, "size": size}
-        per_arm: dict[str, dict[str, np.ndarray]] = {}
-        for arm in ARMS:
-            rows = [arms[arm][n] for n in names]
-            vals = {u: np.array([r[u] for r in rows]) for u in (*USES, "shifted_advantage_as_reward")}
-            vals["max_abs"] = np.array([r["max_advantage_mean_abs"] for r in rows])
-            per_arm[arm] = vals
-            all_max = np.concatenate([np.asarray(r["max_advantage"], dtype=float) for r in rows])
-            entry[arm] = {
-                **{u: summarize_scaled_returns(vals[u]) for u in USES},
-                "max_advantage": _max_summary(all_max),
-                "mean_train_seconds": float(np.mean([r["train_seconds"] for r in rows])),
-                "fraction_pairs_with_absorbing": float(
-                    np.mean([r["fraction_pairs_with_absorbing"] for r in rows])
-                ),
-            }
-        w, wo = per_arm["with_absorbing"], per_arm["without_absorbing"]
-        entry["wilcoxon_with_vs_without"] = {
-            **{u: wilcoxon_paired(w[u], wo[u]).as_dict() for u in USES},
-            # Per MDP mean |max_a Â*|: x = with, y = without; a negative mean difference = closer to 0 with.
-            "max_advantage_mean_abs": wilcoxon_paired(w["max_abs"], wo["max_abs"]).as_dict(),
-        }
-        out_groups.append(entry)
-        p = pooled.setdefault(labels, {})
-        for arm, vals in per_arm.items():
-            for k in (*USES, "max_abs"):
-                p.setdefault(f"{arm}:{k}", []).extend(vals[k].tolist())
-    pooled_tests = {
-        labels: {
-            "n_pairs": len(p["with_absorbing:greedy_advantage"]),
-            **{
-                k: wilcoxon_paired(p[f"with_absorbing:{k}"], p[f"without_absorbing:{k}"]).as_dict()
-                for k in (*USES, "max_abs")
-            },
-        }
-        for labels, p in pooled.items()
-    }
-    per_mdp = [
-        {
-            "mdp": c["mdp"]["name"],
-            "size": c["size"],
-            "labels": c["labels"],
-            "include_absorbing": c["include_absorbing"],
-            **{u: r[u] for u in (*USES, "shifted_advantage_as_reward")},
-            "max_advantage_mean": r["max_advantage_mean"],
-            "max_advantage_mean_abs": r["max_advantage_mean_abs"],
-            "train_seconds": r["train_seconds"],
-        }
-        for c, r in zip(cells, results)
-    ]
-    return {"groups": out_groups, "pooled_over_sizes": pooled_tests, "per_mdp": per_mdp}
-
-
 def _plots(
     out: Path, cells: list[dict[str, Any]], results: list[dict[str, Any]], summary: dict[str, Any]
 ) -> None:
     plt = pyplot()
 
-    groups = _group(cells, results)
+    groups = group_arms(cells, results)
     labels_kinds = sorted({k for k, _ in groups})
     sizes = sorted({s for _, s in groups})
     # Fig. 8: histograms of max_a Â* over all start states of all MDPs.
@@ -261,8 +174,10 @@ def run(args: Args) -> int:
         args,
         experiment="absorbing",
         resolved=resolved,
-        cell_fn=run_advantage_cell,
-        summarize=lambda cells, results: summarize(cells, results, resolved[0]),
+        cell_fn=ADVANTAGE_CELL,
+        summarize=lambda cells, results: summarize_absorbing(
+            cells, results, [s["name"] for s in resolved[0]]
+        ),
         compute_seconds=advantage_compute_seconds,
         plots=_plots,
         summary_text=summary_text,

@@ -25,26 +25,22 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from rlhf.experiments.advantage import ADVANTAGE_USES
-from rlhf.experiments.stats import summarize_scaled_returns, wilcoxon_paired
+from rlhf.experiments.advantage_cells import advantage_compute_seconds
+from rlhf.experiments.advantage_vs_reward import summarize_advantage_vs_reward
 from rlhf.plotting import pyplot, save_figure
-from rlhf_commands._advantage_cells import (
+from rlhf_commands._advantage import (
+    ADVANTAGE_CELL,
     USE_LABELS,
     AdvantageArgs,
-    advantage_compute_seconds,
-    fmt_p,
     resolve_advantage_run,
-    run_advantage_cell,
     run_and_report,
 )
+from rlhf_commands._flags import fmt_p
 
 QUICK_N_MDPS = 3
 QUICK_SIZES: tuple[int, ...] = (300, 1000)
 QUICK_N_STEPS = 200
-EQUALITY_TOL = 1e-9
-"""Largest |greedy Â* − shifted Â* as reward| scaled-return difference counted as equal."""
 
 
 @dataclass
@@ -58,73 +54,6 @@ class Args(AdvantageArgs):
     """Run folder (default runs/advantage-vs-reward, or …-quick with --quick). Reruns resume."""
     quick: bool = False
     """A small version for tests and CI: 3 MDPs, 300 and 1000 pairs, noiseless labels, 200 learner steps."""
-
-
-def summarize(cells: list[dict[str, Any]], results: list[dict[str, Any]]) -> dict[str, Any]:
-    """results.json content: per (labels, size) group, pooled over sizes, and the shift check."""
-    groups: dict[tuple, list[dict[str, Any]]] = {}
-    for cell, res in zip(cells, results):
-        groups.setdefault((cell["labels"], cell["size"]), []).append(res)
-    out_groups = []
-    pooled: dict[str, dict[str, list[float]]] = {}
-    for (labels, size), rows in sorted(groups.items()):
-        vals = {u: np.array([r[u] for r in rows]) for u in ADVANTAGE_USES}
-        gap = np.abs(vals["greedy_advantage"] - vals["shifted_advantage_as_reward"])
-        out_groups.append(
-            {
-                "labels": labels,
-                "size": size,
-                **{u: summarize_scaled_returns(vals[u]) for u in ADVANTAGE_USES},
-                "wilcoxon_greedy_vs_as_reward": wilcoxon_paired(
-                    vals["greedy_advantage"], vals["advantage_as_reward"]
-                ).as_dict(),
-                "wilcoxon_greedy_vs_shifted": wilcoxon_paired(
-                    vals["greedy_advantage"], vals["shifted_advantage_as_reward"]
-                ).as_dict(),
-                "n_greedy_at_least_as_reward": int(
-                    np.sum(vals["greedy_advantage"] >= vals["advantage_as_reward"] - EQUALITY_TOL)
-                ),
-                "shifted_equals_greedy": {
-                    "max_abs_difference": float(gap.max()),
-                    "n_mismatch": int(np.sum(gap > EQUALITY_TOL)),
-                },
-                "max_advantage_mean_abs": float(np.mean([r["max_advantage_mean_abs"] for r in rows])),
-            }
-        )
-        p = pooled.setdefault(labels, {u: [] for u in ADVANTAGE_USES})
-        for u in ADVANTAGE_USES:
-            p[u].extend(vals[u].tolist())
-    pooled_out = {
-        labels: {
-            **{u: summarize_scaled_returns(p[u]) for u in ADVANTAGE_USES},
-            "wilcoxon_greedy_vs_as_reward": wilcoxon_paired(
-                p["greedy_advantage"], p["advantage_as_reward"]
-            ).as_dict(),
-        }
-        for labels, p in pooled.items()
-    }
-    all_gap = np.array([abs(r["greedy_advantage"] - r["shifted_advantage_as_reward"]) for r in results])
-    per_mdp = [
-        {
-            "mdp": c["mdp"]["name"],
-            "size": c["size"],
-            "labels": c["labels"],
-            **{u: r[u] for u in ADVANTAGE_USES},
-            "max_advantage_mean": r["max_advantage_mean"],
-            "train_seconds": r["train_seconds"],
-        }
-        for c, r in zip(cells, results)
-    ]
-    return {
-        "groups": out_groups,
-        "pooled_over_sizes": pooled_out,
-        "shifted_equals_greedy": {
-            "n_cells": int(all_gap.size),
-            "n_mismatch": int(np.sum(all_gap > EQUALITY_TOL)),
-            "max_abs_difference": float(all_gap.max()) if all_gap.size else 0.0,
-        },
-        "per_mdp": per_mdp,
-    }
 
 
 def _plot(out: Path, summary: dict[str, Any]) -> None:
@@ -210,8 +139,8 @@ def run(args: Args) -> int:
             quick_sizes=QUICK_SIZES,
             quick_n_steps=QUICK_N_STEPS,
         ),
-        cell_fn=run_advantage_cell,
-        summarize=summarize,
+        cell_fn=ADVANTAGE_CELL,
+        summarize=summarize_advantage_vs_reward,
         compute_seconds=advantage_compute_seconds,
         plots=lambda out, cells, results, summary: _plot(out, summary),
         summary_text=summary_text,

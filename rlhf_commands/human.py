@@ -21,37 +21,46 @@ import functools
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal, Mapping
+from typing import Any, Literal
 
-import numpy as np
-
-from rlhf.experiments.runner import run_cells, run_folder
-from rlhf.experiments.stats import summarize_scaled_returns, wilcoxon_paired
-from rlhf.io import atomic_open, write_json
+from rlhf.experiments.human_partitions import (
+    THESIS_NAMES,
+    HumanSettings,
+    condition_dataset,
+    human_cells,
+    order_conditions,
+    partition_indices,
+    run_human_cell,
+    summarize_human,
+)
+from rlhf.experiments.runner import run_folder
+from rlhf.experiments.stats import NEAR_OPTIMAL_THRESHOLD
+from rlhf.io import write_json
 from rlhf.plotting import pyplot, save_figure
-from rlhf_commands._learn import MODELS, code_version, learn_reward, stable_seed
-from rlhf_commands._mdps import HUMAN_DATA, build_mdp, delivery_spec, evaluator_for, policy_set_for
-from rlhf_commands._run import pick
+from rlhf_commands._flags import (
+    RunFlags,
+    code_version,
+    default_out,
+    flag_errors,
+    pick,
+    run_experiment_cells,
+    write_text,
+)
+from rlhf_commands._mdps import DELIVERY, HUMAN_DATA
 from rlhf_commands.sweep import MODEL_STYLE
 
-#: Thesis names of the published conditions (SPEC §8).
-THESIS_NAMES: dict[str, str] = {
-    "Privileged-Control": "NO-STATS-UI",
-    "Pr-Privileged": "Σr-UI",
-    "Regret-Privileged": "REGRET-UI",
-}
+__all__ = ["Args", "partition_indices", "run"]
+
 FIG6_CONDITION = "Privileged-Control"
 DEFAULT_PARTITIONS: tuple[int, ...] = (1, 2, 5, 10, 20)
 QUICK_PARTITIONS: tuple[int, ...] = (1, 2)
 DEFAULT_SEEDS: tuple[int, ...] = tuple(range(10))
-CELL_VERSION = 1
+HUMAN_CELL = functools.partial(run_human_cell, domain=DELIVERY)
+"""The human-partition cell function on the delivery domain (picklable, for the runner's workers)."""
 
 
 @dataclass
-class Args:
-    """Figs. 6 and 12: learn r̂ with partial return and regret from partitions of each human condition;
-    fraction near-optimal and scaled return on the delivery task, Wilcoxon per condition."""
-
+class _HumanFlags:
     data: Path = HUMAN_DATA
     """Folder with <C>_full_filtered_segment_pairs.npy and <C>_full_filtered_Y.npy per condition."""
     conditions: tuple[str, ...] = ()
@@ -67,79 +76,19 @@ class Args:
     """Preference models that learn r̂."""
     method: Literal["successor_features", "exact"] = "successor_features"
     """How the regret model gets V*/Q* of r̂ (successor features over Π as in the thesis, or exact)."""
+
+
+@dataclass
+class Args(RunFlags, _HumanFlags):
+    """Figs. 6 and 12: learn r̂ with partial return and regret from partitions of each human condition;
+    fraction near-optimal and scaled return on the delivery task, Wilcoxon per condition."""
+
     gamma: float = 0.999
     """Discount of the regret model's values and of the evaluation."""
     out: Path | None = None
     """Run folder (default runs/human, or runs/human-quick with --quick). Reruns resume."""
-    backend: Literal["process", "serial", "ray"] = "process"
-    """Where cells run: a local process pool, this process, or Ray."""
-    workers: int | None = None
-    """Parallel workers (default: all CPUs)."""
     quick: bool = False
     """A small version for tests and CI: partitions 1 and 2, seed 0 (flags given explicitly win)."""
-    progress: bool = True
-    """Show a progress bar."""
-
-
-# --------------------------------------------------------------------------- data
-
-
-@functools.lru_cache(maxsize=16)
-def _condition_dataset(folder: str, condition: str) -> Any:
-    from rlhf.human import load_human_condition
-
-    mdp = build_mdp(delivery_spec())
-    return load_human_condition(folder, condition, mdp, mdp.shape)
-
-
-def partition_indices(n: int, k: int, size: int, seed: int) -> list[np.ndarray]:
-    """Shuffle ``range(n)`` with ``seed`` and cut the first ``k·size`` into ``k`` consecutive parts."""
-    if k < 1 or size < 1 or k * size > n:
-        raise ValueError(f"partitions: cannot cut {k} partitions of {size} pairs from {n} pairs")
-    perm = np.random.default_rng(seed).permutation(n)
-    return [perm[j * size : (j + 1) * size] for j in range(k)]
-
-
-def run_human_cell(cell: Mapping[str, Any]) -> dict[str, Any]:
-    """Learn r̂ from one partition of one condition with the cell's model; score its policy."""
-    t0 = time.perf_counter()
-    spec = delivery_spec()
-    mdp = build_mdp(spec)
-    evaluator = evaluator_for(spec, cell["gamma"])
-    full = _condition_dataset(cell["data"], cell["condition"])
-    idx = partition_indices(len(full), cell["partitions"], cell["size"], cell["seed"])[cell["part"]]
-    dataset = full.subset(np.sort(idx))
-    policy_set = (
-        policy_set_for(spec, cell["gamma"])
-        if cell["model"] == "regret" and cell["method"] == "successor_features"
-        else None
-    )
-    t1 = time.perf_counter()
-    reward, info = learn_reward(
-        mdp,
-        dataset,
-        cell["model"],
-        features="reward",
-        method=cell["method"],
-        seed=stable_seed("learner", dict(cell)),
-        gamma=cell["gamma"],
-        policy_set=policy_set,
-    )
-    t2 = time.perf_counter()
-    scaled = evaluator.scaled_return(evaluator.policy_for_reward(reward))
-    t3 = time.perf_counter()
-    return {
-        "scaled_return": float(scaled),
-        "near_optimal": bool(scaled > 0.9),
-        "n_pairs": len(dataset),
-        "data_seconds": t1 - t0,
-        "learn_seconds": t2 - t1,
-        "eval_seconds": t3 - t2,
-        **{k: v for k, v in info.items() if k != "train_seconds"},
-    }
-
-
-# --------------------------------------------------------------------------- the command
 
 
 def _resolve(args: Args) -> tuple[list[str], dict[str, int], tuple[int, ...], tuple[int, ...], Path]:
@@ -150,27 +99,28 @@ def _resolve(args: Args) -> tuple[list[str], dict[str, int], tuple[int, ...], tu
         raise ValueError(
             f"--data: no human conditions (<C>_full_filtered_segment_pairs.npy + _Y.npy) in {args.data}"
         )
-    known = list(THESIS_NAMES)
-    ordered = sorted(found, key=lambda c: (known.index(c) if c in known else len(known), c))
-    conditions = list(args.conditions) or ordered
+    conditions = list(args.conditions) or order_conditions(found)
     missing = [c for c in conditions if c not in found]
     if missing:
         raise ValueError(f"--conditions: {', '.join(missing)} not in {args.data} (found: {', '.join(found)})")
-    partitions = tuple(
-        pick(args.partitions, args.quick, default=DEFAULT_PARTITIONS, quick_default=QUICK_PARTITIONS)
-    )
-    seeds = tuple(pick(args.seeds, args.quick, default=DEFAULT_SEEDS, quick_default=(0,)))
-    if not partitions or any(k < 1 for k in partitions):
-        raise ValueError(f"--partitions: expected positive numbers of partitions, got {list(partitions)}")
-    if not seeds:
-        raise ValueError("--seeds: expected at least one seed")
-    if not args.models:
-        raise ValueError("--models: expected at least one of partial_return, regret")
-    if not 0.0 < args.gamma < 1.0:
-        raise ValueError(f"--gamma: expected a discount in (0, 1), got {args.gamma}")
-    sizes = {c: len(_condition_dataset(str(Path(args.data).resolve()), c)) for c in conditions}
-    out = args.out or Path("runs/human-quick" if args.quick else "runs/human")
-    return conditions, sizes, tuple(sorted(set(partitions))), seeds, out
+    settings = _settings(args)
+    data = str(Path(args.data).resolve())
+    sizes = {c: len(condition_dataset(DELIVERY, data, c)) for c in conditions}
+    return conditions, sizes, settings.partitions, settings.seeds, default_out(args, "human")
+
+
+def _settings(args: Args) -> HumanSettings:
+    partitions = pick(args.partitions, args.quick, default=DEFAULT_PARTITIONS, quick_default=QUICK_PARTITIONS)
+    seeds = pick(args.seeds, args.quick, default=DEFAULT_SEEDS, quick_default=(0,))
+    with flag_errors(args):
+        return HumanSettings(
+            partitions=tuple(partitions),
+            seeds=tuple(seeds),
+            partition_base=args.partition_base,
+            models=tuple(args.models),
+            method=args.method,
+            gamma=args.gamma,
+        )
 
 
 def make_cells(
@@ -180,84 +130,15 @@ def make_cells(
     partitions: tuple[int, ...],
     seeds: tuple[int, ...],
 ) -> list[dict[str, Any]]:
-    data = str(Path(args.data).resolve())
-    base_min = min(sizes.values())
-    cells = []
-    # Seed-major order: a run stopped early has every condition and k for the seeds it finished.
-    for seed in seeds:
-        for cond in conditions:
-            base = base_min if args.partition_base == "min" else sizes[cond]
-            for k in partitions:
-                size = base // k
-                if size < 1:
-                    raise ValueError(f"--partitions: {k} partitions of {base} pairs leave none per partition")
-                for part in range(k):
-                    for model in args.models:
-                        cells.append(
-                            {
-                                "experiment": "human",
-                                "version": CELL_VERSION,
-                                "data": data,
-                                "condition": cond,
-                                "partitions": k,
-                                "size": size,
-                                "seed": seed,
-                                "part": part,
-                                "model": model,
-                                "method": args.method,
-                                "gamma": args.gamma,
-                            }
-                        )
-    return cells
+    """Every (seed, condition, k, partition, model) cell (:func:`rlhf.experiments.human_partitions.human_cells`)."""
+    from dataclasses import replace
+
+    settings = replace(_settings(args), partitions=partitions, seeds=seeds)
+    with flag_errors(args):
+        return human_cells(settings, str(Path(args.data).resolve()), {c: sizes[c] for c in conditions})
 
 
-def aggregate(cells: list[dict[str, Any]], results: list[dict[str, Any]]) -> dict[str, Any]:
-    table: dict[tuple[str, int, str], dict[tuple[int, int], float]] = {}
-    size_of: dict[tuple[str, int], int] = {}
-    for cell, res in zip(cells, results):
-        key = (cell["condition"], cell["partitions"], cell["model"])
-        table.setdefault(key, {})[(cell["seed"], cell["part"])] = res["scaled_return"]
-        size_of[(cell["condition"], cell["partitions"])] = cell["size"]
-    conditions = list(dict.fromkeys(c["condition"] for c in cells))
-    partitions = sorted({k[1] for k in table})
-    models = sorted({k[2] for k in table}, key=MODELS.index)
-    groups, tests = [], []
-    for cond in conditions:
-        for k in partitions:
-            for model in models:
-                vals = list(table.get((cond, k, model), {}).values())
-                groups.append(
-                    {
-                        "condition": cond,
-                        "thesis_name": THESIS_NAMES.get(cond, cond),
-                        "partitions": k,
-                        "partition_size": size_of[(cond, k)],
-                        "model": model,
-                        **summarize_scaled_returns(vals),
-                    }
-                )
-            if {"regret", "partial_return"} <= set(models):
-                reg, pr = table[(cond, k, "regret")], table[(cond, k, "partial_return")]
-                units = sorted(set(reg) & set(pr))
-                x, y = [reg[u] for u in units], [pr[u] for u in units]
-                sr, sp = summarize_scaled_returns(x), summarize_scaled_returns(y)
-                tests.append(
-                    {
-                        "condition": cond,
-                        "partitions": k,
-                        "partition_size": size_of[(cond, k)],
-                        "regret_fraction_near_optimal": sr["fraction_near_optimal"],
-                        "partial_return_fraction_near_optimal": sp["fraction_near_optimal"],
-                        "wilcoxon": wilcoxon_paired(x, y).as_dict(),
-                    }
-                )
-    return {
-        "conditions": conditions,
-        "partitions": partitions,
-        "models": models,
-        "groups": groups,
-        "wilcoxon": tests,
-    }
+# --------------------------------------------------------------------------- the report
 
 
 def _group(summary: dict[str, Any], cond: str, k: int, model: str) -> dict[str, Any]:
@@ -277,7 +158,7 @@ def plot_conditions(summary: dict[str, Any], conditions: list[str], path: Path, 
         sizes = [_group(summary, cond, k, summary["models"][0])["partition_size"] for k in parts]
         for i, (metric, ylabel) in enumerate(
             (
-                ("fraction_near_optimal", "fraction near-optimal (> 0.9)"),
+                ("fraction_near_optimal", f"fraction near-optimal (> {NEAR_OPTIMAL_THRESHOLD:g})"),
                 ("clipped_mean", "mean scaled return (clipped to [−1, 1])"),
             )
         ):
@@ -376,17 +257,9 @@ def _run(
     config: dict[str, Any],
 ) -> int:
     t0 = time.perf_counter()
-    results = run_cells(
-        cells,
-        run_human_cell,
-        out,
-        backend=args.backend,
-        n_workers=args.workers,
-        progress=args.progress,
-        desc="human",
-    )
+    results = run_experiment_cells(args, cells, HUMAN_CELL, out, "human")
     wall = time.perf_counter() - t0
-    summary = aggregate(cells, results)
+    summary = summarize_human(cells, results)
     cell_seconds = sum(r["data_seconds"] + r["learn_seconds"] + r["eval_seconds"] for r in results)
     header = (
         f"Learning r̂ from human preferences (delivery task): conditions {', '.join(conditions)} "
@@ -410,8 +283,7 @@ def _run(
     plot_conditions(summary, conditions, out / "fig12.png", "Fig. 12: learning r̂ from each UI condition")
     written.append(out / "fig12.png")
     text = format_summary(summary, header)
-    with atomic_open(out / "summary.txt", "w") as f:
-        f.write(text)
+    write_text(out / "summary.txt", text)
     print(text, end="")
     print("wrote " + ", ".join(str(p) for p in written))
     return 0

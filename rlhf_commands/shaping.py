@@ -27,48 +27,44 @@ Outputs in ``--out``: ``cells/`` (resumable, one per (MDP, reward, seed)), ``con
 
 from __future__ import annotations
 
-import itertools
-import time
+import functools
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, Mapping
+from typing import Any, Literal
 
 import numpy as np
 
-from rlhf.experiments.stats import summarize_scaled_returns, wilcoxon_paired
+from rlhf.experiments.advantage_cells import AdvantageLearnerSettings
+from rlhf.experiments.shaping import (
+    Reward,
+    ShapingSettings,
+    run_shaping_cell,
+    shaping_cells,
+    shaping_compute_seconds,
+    summarize_shaping,
+)
 from rlhf.plotting import pyplot, save_figure
-from rlhf_commands._advantage_cells import (
+from rlhf_commands._advantage import DEFAULT_N_MDPS, run_and_report
+from rlhf_commands._flags import (
     MdpFlags,
     RunFlags,
-    advantage_cell,
-    check_common,
     default_out,
+    flag_errors,
     fmt_p,
-    learn_advantage_table,
-    learner_settings,
-    quick_specs,
-    run_and_report,
+    mdp_specs,
+    pick,
     run_config,
 )
-from rlhf_commands._learn import stable_seed
-from rlhf_commands._mdps import build_mdp, evaluator_for
-from rlhf_commands._run import pick
+from rlhf_commands._mdps import DELIVERY
 
-Reward = Literal["true_reward", "optimal_advantage", "learned_advantage", "shifted_learned_advantage"]
-REWARDS: tuple[str, ...] = (
-    "true_reward",
-    "optimal_advantage",
-    "learned_advantage",
-    "shifted_learned_advantage",
-)
 REWARD_LABELS: dict[str, str] = {
     "true_reward": "true r",
     "optimal_advantage": "A*_r (exact) as reward",
     "learned_advantage": "Â*_r (learned) as reward",
     "shifted_learned_advantage": "shifted Â*_r as reward",
 }
-SHAPING_CELL_VERSION = 2
-"""Version 2: the Â* learner's resolved hyper-parameters are part of the cell (see _advantage_cells)."""
+SHAPING_CELL = functools.partial(run_shaping_cell, domain=DELIVERY)
+"""The shaping cell function on the delivery domain (picklable, for the runner's workers)."""
 QUICK = {"n_mdps": 3, "total_timesteps": 4000, "eval_freq": 200, "size": 1000, "n_steps": 200}
 DEFAULTS = {"total_timesteps": 100_000, "eval_freq": 1000, "size": 10_000}
 
@@ -99,6 +95,8 @@ class _ShapingFlags:
     """Optimisation steps of the Â* learner (default: AdvantageLearner's; 200 with --quick)."""
     advantage_learning_rate: float | None = None
     """Adam step size of the Â* learner (default: AdvantageLearner's)."""
+    device: str = "auto"
+    """Torch device of the Â* learner."""
 
 
 @dataclass
@@ -110,8 +108,6 @@ class Args(RunFlags, _ShapingFlags, MdpFlags):
     """First board seed, the Â* dataset / learner seed, and the base of the Q-learning seeds."""
     gamma: float = 0.999
     """Discount of Q-learning, A*, the labels and the evaluation."""
-    device: str = "auto"
-    """Torch device of the Â* learner."""
     out: Path | None = None
     """Run folder (default runs/shaping, or runs/shaping-quick with --quick). Reruns resume."""
     quick: bool = False
@@ -127,195 +123,35 @@ def _resolve(args: Args) -> tuple[list[dict[str, Any]], list[dict[str, Any]], Pa
     eval_freq = pick(args.eval_freq, q, default=DEFAULTS["eval_freq"], quick_default=QUICK["eval_freq"])
     size = pick(args.size, q, default=DEFAULTS["size"], quick_default=QUICK["size"])
     n_steps = pick(args.advantage_n_steps, q, default=None, quick_default=QUICK["n_steps"])
-    check_common((size,), (args.labels,), args.gamma)
-    if not args.rewards:
-        raise ValueError(f"--rewards: expected at least one of {', '.join(REWARDS)}")
-    bad = [r for r in args.rewards if r not in REWARDS]
-    if bad:
-        raise ValueError(f"--rewards: unknown reward {bad[0]!r}; expected one of {', '.join(REWARDS)}")
-    if total < 1 or eval_freq < 1 or eval_freq > total:
-        raise ValueError(
-            f"--total-timesteps / --eval-freq: expected 1 <= eval_freq <= total_timesteps, got {eval_freq} and {total}"
+    with flag_errors(args, {"n_steps": "--advantage-n-steps", "learning_rate": "--advantage-learning-rate"}):
+        learner = AdvantageLearnerSettings.resolve(n_steps, args.advantage_learning_rate)
+    with flag_errors(args):
+        settings = ShapingSettings(
+            rewards=tuple(args.rewards),
+            n_seeds=args.n_seeds,
+            total_timesteps=int(total),
+            eval_freq=int(eval_freq),
+            size=int(size),
+            learner=learner,
+            max_episode_steps=args.max_episode_steps,
+            learning_rate=args.learning_rate,
+            exploration_initial_eps=args.exploration_initial_eps,
+            labels=args.labels,
+            gamma=args.gamma,
+            seed=args.seed,
+            device=args.device,
         )
-    if args.n_seeds < 1:
-        raise ValueError(f"--n-seeds: expected at least 1, got {args.n_seeds}")
-    if args.max_episode_steps < 1:
-        raise ValueError(f"--max-episode-steps: expected at least 1, got {args.max_episode_steps}")
-    if not 0.0 < args.learning_rate <= 1.0:
-        raise ValueError(f"--learning-rate: expected a step size in (0, 1], got {args.learning_rate}")
-    if n_steps is not None and n_steps < 1:
-        raise ValueError(f"--advantage-n-steps: expected at least 1, got {n_steps}")
-    specs = quick_specs(args, q, QUICK["n_mdps"])
-    rewards = tuple(dict.fromkeys(args.rewards))
-    cells = [
-        {
-            "experiment": "shaping",
-            "version": SHAPING_CELL_VERSION,
-            "mdp": spec,
-            "reward": reward,
-            "run": run,
-            "seed": args.seed,
-            "total_timesteps": int(total),
-            "eval_freq": int(eval_freq),
-            "max_episode_steps": int(args.max_episode_steps),
-            "learning_rate": float(args.learning_rate),
-            "exploration_initial_eps": float(args.exploration_initial_eps),
-            "gamma": float(args.gamma),
-            # Only the learned rewards depend on the preference data.
-            "advantage": (
-                {
-                    "size": int(size),
-                    "labels": args.labels,
-                    "learner": learner_settings(n_steps, args.advantage_learning_rate),
-                    "device": args.device,
-                }
-                if "learned" in reward
-                else None
-            ),
-        }
-        for spec in specs
-        for reward in rewards
-        for run in range(args.n_seeds)
-    ]
+    specs = mdp_specs(args, q, default_n_mdps=DEFAULT_N_MDPS, quick_n_mdps=QUICK["n_mdps"])
+    cells = shaping_cells(settings, specs)
     resolved = {
         "n_mdps": len(specs),
         "total_timesteps": total,
         "eval_freq": eval_freq,
         "size": size,
         "advantage_n_steps": n_steps,
-        "rewards": list(rewards),
+        "rewards": list(settings.rewards),
     }
     return specs, cells, default_out(args, "shaping"), run_config("shaping", args, resolved, specs)
-
-
-def reward_table(cell: Mapping[str, Any]) -> tuple[np.ndarray | None, dict[str, Any]]:
-    """The ``(S, A)`` table Q-learning is trained on (None = the env's own reward) and fit facts."""
-    from rlhf.planning import value_iteration
-    from rlhf.wrappers import shift_advantage
-
-    kind = cell["reward"]
-    if kind == "true_reward":
-        return None, {}
-    mdp = build_mdp(cell["mdp"])
-    if kind == "optimal_advantage":
-        vi = value_iteration(mdp.transition_sparse, mdp.reward_matrix, mdp.terminal_mask, cell["gamma"])
-        return np.asarray(vi.advantages), {}
-    adv = cell["advantage"]
-    table, info = learn_advantage_table(
-        advantage_cell(
-            cell["mdp"],
-            adv["size"],
-            adv["labels"],
-            True,
-            seed=cell["seed"],
-            gamma=cell["gamma"],
-            learner=adv["learner"],
-            device=adv["device"],
-        )
-    )
-    if kind == "shifted_learned_advantage":
-        table = shift_advantage(table)
-    return table, info
-
-
-def run_shaping_cell(cell: Mapping[str, Any]) -> dict[str, Any]:
-    """One Q-learning run on one MDP with one reward; the learning curve under the true reward and its AAC."""
-    from gymnasium.wrappers import TimeLimit
-    from stable_baselines3.common.logger import Logger
-
-    from delivery_env.env import DeliveryEnv
-    from rlhf.callbacks import PolicyEvaluationCallback
-    from rlhf.qlearning import QLearning
-    from rlhf.wrappers import LearnedRewardWrapper
-
-    mdp = build_mdp(cell["mdp"])
-    evaluator = evaluator_for(cell["mdp"], cell["gamma"])
-    table, info = reward_table(cell)
-    env: Any = TimeLimit(
-        DeliveryEnv(board=mdp.board, reward_weights=mdp.reward_weights),
-        max_episode_steps=cell["max_episode_steps"],
-    )
-    if table is not None:
-        env = LearnedRewardWrapper.tabular_reward(env, table)
-    seed = stable_seed(
-        "shaping-q", dict(cell["mdp"]), cell["reward"], int(cell["run"]), int(cell["seed"])
-    ) % (2**31)
-    agent = QLearning(
-        env,
-        learning_rate=cell["learning_rate"],
-        gamma=cell["gamma"],
-        exploration_initial_eps=cell["exploration_initial_eps"],
-        seed=seed,
-        log_interval=10**9,
-        logger=Logger(folder=None, output_formats=[]),  # nothing logged (SB3's default makes a temp folder)
-    )
-    callback = PolicyEvaluationCallback(evaluator, cell["eval_freq"], dump=False)
-    t0 = time.perf_counter()
-    agent.learn(cell["total_timesteps"], callback=callback)
-    seconds = time.perf_counter() - t0
-    steps, curve = callback.curve
-    result: dict[str, Any] = {
-        "timesteps": steps.tolist(),
-        "scaled_returns": np.round(curve, 6).tolist(),
-        "aac": callback.aac(),
-        "final_scaled_return": float(curve[-1]),
-        "episodes": int(agent._episode_num),
-        "q_seconds": seconds,
-    }
-    if table is not None:
-        result["reward_max_mean"] = float(
-            np.asarray(table).max(axis=1)[np.asarray(mdp.initial_state_dist) > 0].mean()
-        )
-    result.update(info)
-    return result
-
-
-def summarize(
-    cells: list[dict[str, Any]], results: list[dict[str, Any]], specs: list[dict[str, Any]]
-) -> dict[str, Any]:
-    """results.json content: per reward AAC / final scaled return, pairwise Wilcoxon on per-MDP AAC."""
-    names = [s["name"] for s in specs]
-    rewards = list(dict.fromkeys(c["reward"] for c in cells))
-    aac: dict[str, dict[str, list[float]]] = {r: {n: [] for n in names} for r in rewards}
-    final: dict[str, dict[str, list[float]]] = {r: {n: [] for n in names} for r in rewards}
-    for c, r in zip(cells, results):
-        aac[c["reward"]][c["mdp"]["name"]].append(r["aac"])
-        final[c["reward"]][c["mdp"]["name"]].append(r["final_scaled_return"])
-    aac_mdp = {r: np.array([np.mean(aac[r][n]) for n in names]) for r in rewards}
-    final_mdp = {r: np.array([np.mean(final[r][n]) for n in names]) for r in rewards}
-    per_reward: dict[str, dict[str, Any]] = {
-        r: {
-            "aac_mean": float(aac_mdp[r].mean()),
-            "aac_median": float(np.median(aac_mdp[r])),
-            "aac_std": float(aac_mdp[r].std()),
-            "final_scaled_return": summarize_scaled_returns(final_mdp[r]),
-            "mean_q_seconds": float(
-                np.mean([res["q_seconds"] for c, res in zip(cells, results) if c["reward"] == r])
-            ),
-        }
-        for r in rewards
-    }
-    tests = {
-        f"{a}_vs_{b}": wilcoxon_paired(aac_mdp[a], aac_mdp[b]).as_dict()
-        for a, b in itertools.combinations(rewards, 2)
-    }
-    order = sorted(rewards, key=lambda r: -per_reward[r]["aac_mean"])
-    per_mdp = [
-        {
-            "mdp": n,
-            **{f"aac_{r}": float(aac_mdp[r][i]) for r in rewards},
-            **{f"final_{r}": float(final_mdp[r][i]) for r in rewards},
-        }
-        for i, n in enumerate(names)
-    ]
-    return {
-        "aac_definition": "mean over the curve of 1 - clip(scaled return, -1, 1) (trapezoid over env steps); "
-        "0 = optimal from the start, lower = faster learning",
-        "rewards": per_reward,
-        "wilcoxon_aac": tests,
-        "aac_ordering_largest_first": order,
-        "per_mdp": per_mdp,
-    }
 
 
 def _plots(
@@ -394,11 +230,9 @@ def run(args: Args) -> int:
         args,
         experiment="shaping",
         resolved=resolved,
-        cell_fn=run_shaping_cell,
-        summarize=lambda cells, results: summarize(cells, results, resolved[0]),
-        compute_seconds=lambda results: float(
-            sum(r["q_seconds"] + r.get("train_seconds", 0.0) for r in results)
-        ),
+        cell_fn=SHAPING_CELL,
+        summarize=lambda cells, results: summarize_shaping(cells, results, [s["name"] for s in resolved[0]]),
+        compute_seconds=shaping_compute_seconds,
         plots=_plots,
         summary_text=summary_text,
         figures=("fig10_curves.png", "fig10_aac.png"),

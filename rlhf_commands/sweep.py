@@ -15,43 +15,40 @@ and ``summary.txt``.
 
 from __future__ import annotations
 
+import functools
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal, Mapping
+from typing import Any, Literal
 
-import numpy as np
-
-from rlhf.experiments.runner import cell_key, load_finished_cells, run_cells, run_folder
-from rlhf.experiments.stats import summarize_scaled_returns, wilcoxon_paired
-from rlhf.io import atomic_open, write_json
+from rlhf.experiments.runner import run_folder
+from rlhf.experiments.stats import NEAR_OPTIMAL_THRESHOLD
+from rlhf.experiments.sweep import SweepSettings, finished_mdps, run_sweep_cell, summarize_sweep, sweep_cells
+from rlhf.io import write_json
 from rlhf.plotting import pyplot, save_figure
-from rlhf_commands._learn import MODELS, cell_dataset_seed, code_version, learn_reward, stable_seed
-from rlhf_commands._mdps import build_mdp, evaluator_for, folder_specs, generator_specs, policy_set_for
-from rlhf_commands._run import pick
+from rlhf_commands._flags import (
+    MdpFlags,
+    RunFlags,
+    code_version,
+    default_out,
+    flag_errors,
+    mdp_specs,
+    pick,
+    run_experiment_cells,
+    write_text,
+)
+from rlhf_commands._mdps import DELIVERY
 
-LABEL_KINDS: tuple[str, ...] = ("noiseless", "stochastic")
 DEFAULT_SIZES: tuple[int, ...] = (300, 1000, 3000, 10000, 30000, 100000)
 DEFAULT_N_MDPS = 100
 QUICK_N_MDPS = 4
 QUICK_SIZES: tuple[int, ...] = (300, 1000)
-CELL_VERSION = 3
-"""Bump when the meaning of a cell changes, so old cell records are not reused."""
+SWEEP_CELL = functools.partial(run_sweep_cell, domain=DELIVERY)
+"""The sweep cell function on the delivery domain (picklable, for the runner's workers)."""
 
 
 @dataclass
-class Args:
-    """Fig. 7: learn r̂ with the partial-return and regret models from regret-generated preferences on
-    random delivery MDPs; fraction near-optimal, scaled returns and Wilcoxon tests per dataset size."""
-
-    n_mdps: int | None = None
-    """Number of generated random MDPs (board seeds --seed, --seed + 1, …; default 100, 4 with
-    --quick); ignored with --mdps."""
-    seed: int = 0
-    """First board seed, and the seed of every dataset draw."""
-    mdps: Path | None = None
-    """Folder of MDP JSON files (e.g. ../shared/data/reference_mdps, the reference's 50) instead of
-    generated boards."""
+class _SweepFlags:
     sizes: tuple[int, ...] | None = None
     """Dataset sizes (number of preference pairs; default 300 1000 3000 10000 30000 100000, 300 1000
     with --quick)."""
@@ -64,192 +61,62 @@ class Args:
     method: Literal["successor_features", "exact"] = "successor_features"
     """How the regret model gets V*/Q* of r̂: successor features over a policy set (Eq. 7, the
     thesis' method) or exact planning."""
-    gamma: float = 0.999
-    """Discount of the labels' V*/A* and of the evaluation (the reference uses 0.999)."""
-    out: Path | None = None
-    """Run folder (default runs/sweep, or runs/sweep-quick with --quick). Reruns resume."""
-    backend: Literal["process", "serial", "ray"] = "process"
-    """Where cells run: a local process pool, this process, or Ray (pip install 'regret-rlhf[ray]')."""
-    workers: int | None = None
-    """Parallel workers (default: all CPUs)."""
-    quick: bool = False
-    """A small version for tests and CI: 4 MDPs × sizes 300 and 1000 (flags given explicitly win)."""
-    progress: bool = True
-    """Show a progress bar."""
-    mdp_limit: int | None = field(default=None)
-    """Use only the first N MDPs of --mdps (default all, 4 with --quick)."""
     finished_only: bool = False
     """Compute nothing: summarise the MDPs whose cells are all finished in --out (e.g. while a sweep
     is still running, or after stopping one)."""
 
 
+@dataclass
+class Args(RunFlags, _SweepFlags, MdpFlags):
+    """Fig. 7: learn r̂ with the partial-return and regret models from regret-generated preferences on
+    random delivery MDPs; fraction near-optimal, scaled returns and Wilcoxon tests per dataset size."""
+
+    n_mdps: int | None = None
+    """Number of generated random MDPs (board seeds --seed, --seed + 1, …; default 100, 4 with
+    --quick); ignored with --mdps."""
+    seed: int = 0
+    """First board seed, and the seed of every dataset draw."""
+    mdps: Path | None = None
+    """Folder of MDP JSON files (e.g. ../shared/data/reference_mdps, the reference's 50) instead of
+    generated boards."""
+    mdp_limit: int | None = None
+    """Use only the first N MDPs of --mdps (default all, 4 with --quick)."""
+    gamma: float = 0.999
+    """Discount of the labels' V*/A* and of the evaluation (the reference uses 0.999)."""
+    out: Path | None = None
+    """Run folder (default runs/sweep, or runs/sweep-quick with --quick). Reruns resume."""
+    quick: bool = False
+    """A small version for tests and CI: 4 MDPs × sizes 300 and 1000 (flags given explicitly win)."""
+
+
+def _settings(args: Args) -> SweepSettings:
+    sizes = pick(args.sizes, args.quick, default=DEFAULT_SIZES, quick_default=QUICK_SIZES)
+    with flag_errors(args):
+        return SweepSettings(
+            sizes=tuple(sizes),
+            labels=tuple(args.labels),
+            models=tuple(args.models),
+            features=args.features,
+            method=args.method,
+            gamma=args.gamma,
+            seed=args.seed,
+        )
+
+
 def _resolve(args: Args) -> tuple[list[dict[str, Any]], tuple[int, ...], Path]:
-    n_mdps = pick(args.n_mdps, args.quick, default=DEFAULT_N_MDPS, quick_default=QUICK_N_MDPS)
-    sizes = tuple(pick(args.sizes, args.quick, default=DEFAULT_SIZES, quick_default=QUICK_SIZES))
-    if n_mdps < 1:
-        raise ValueError(f"--n-mdps: expected at least 1, got {n_mdps}")
-    if not sizes or any(int(n) < 1 for n in sizes):
-        raise ValueError(f"--sizes: expected positive numbers of pairs, got {list(sizes)}")
-    if not args.models:
-        raise ValueError("--models: expected at least one of partial_return, regret")
-    if not args.labels:
-        raise ValueError("--labels: expected at least one of noiseless, stochastic")
-    if not 0.0 < args.gamma <= 1.0:
-        raise ValueError(f"--gamma: expected a discount in (0, 1], got {args.gamma}")
-    if args.mdps is not None:
-        limit = args.mdp_limit if args.mdp_limit is not None else (QUICK_N_MDPS if args.quick else None)
-        specs = folder_specs(args.mdps, limit)
-    else:
-        specs = generator_specs(n_mdps, args.seed)
-    out = args.out or Path("runs/sweep-quick" if args.quick else "runs/sweep")
-    return specs, tuple(sorted({int(n) for n in sizes})), out
+    """``(specs, sizes, out)`` of the flags (validated)."""
+    specs = mdp_specs(args, args.quick, default_n_mdps=DEFAULT_N_MDPS, quick_n_mdps=QUICK_N_MDPS)
+    return specs, _settings(args).sizes, default_out(args, "sweep")
 
 
 def make_cells(args: Args, specs: list[dict[str, Any]], sizes: tuple[int, ...]) -> list[dict[str, Any]]:
-    """One cell per (MDP, size, label kind, model)."""
-    return [
-        {
-            "experiment": "sweep",
-            "version": CELL_VERSION,
-            "mdp": spec,
-            "size": size,
-            "labels": kind,
-            "model": model,
-            "features": args.features,
-            "method": args.method,
-            "gamma": args.gamma,
-            "seed": args.seed,
-        }
-        for spec in specs
-        for size in sizes
-        for kind in args.labels
-        for model in args.models
-    ]
+    """One cell per (MDP, size, label kind, model) (:func:`rlhf.experiments.sweep.sweep_cells`)."""
+    from dataclasses import replace
+
+    return sweep_cells(replace(_settings(args), sizes=sizes), specs)
 
 
-def _policy_set(cell: Mapping[str, Any]) -> Any:
-    if cell["model"] != "regret" or cell["method"] != "successor_features":
-        return None
-    return policy_set_for(cell["mdp"], cell["gamma"])
-
-
-def run_sweep_cell(cell: Mapping[str, Any]) -> dict[str, Any]:
-    """Draw the (MDP, size, labels) dataset, learn r̂ with the cell's model, score its policy."""
-    t_start = time.perf_counter()
-    import rlhf.learners  # noqa: F401  (first cell of a worker: torch import, timed apart)
-    from rlhf.labelers import make_synthetic_dataset
-
-    t0 = time.perf_counter()
-    mdp = build_mdp(cell["mdp"])
-    evaluator = evaluator_for(cell["mdp"], cell["gamma"])
-    t_mdp = time.perf_counter()
-    rng = np.random.default_rng(cell_dataset_seed(cell["mdp"], cell["size"], cell["labels"], cell["seed"]))
-    dataset = make_synthetic_dataset(
-        mdp, int(cell["size"]), rng, label_model="regret", noise=cell["labels"], gamma=cell["gamma"]
-    )
-    t1 = time.perf_counter()
-    policy_set = _policy_set(cell)
-    t_ps = time.perf_counter()
-    reward, info = learn_reward(
-        mdp,
-        dataset,
-        cell["model"],
-        features=cell["features"],
-        method=cell["method"],
-        seed=stable_seed("learner", dict(cell)),
-        gamma=cell["gamma"],
-        policy_set=policy_set,
-    )
-    t2 = time.perf_counter()
-    policy = evaluator.policy_for_reward(reward)
-    scaled = evaluator.scaled_return(policy)
-    t3 = time.perf_counter()
-    return {
-        "scaled_return": float(scaled),
-        "near_optimal": bool(scaled > 0.9),
-        "n_states": int(mdp.n_states),
-        "label_ties": float(np.mean(dataset.labels == 0.5)),
-        "import_seconds": t0 - t_start,
-        "mdp_seconds": t_mdp - t0,
-        "dataset_seconds": t1 - t_mdp,
-        "policy_set_seconds": t_ps - t1,
-        "learn_seconds": t2 - t_ps,
-        "eval_seconds": t3 - t2,
-        **{k: v for k, v in info.items() if k != "train_seconds"},
-    }
-
-
-# --------------------------------------------------------------------------- aggregation
-
-
-def aggregate(cells: list[dict[str, Any]], results: list[dict[str, Any]]) -> dict[str, Any]:
-    """Group scaled returns by (labels, size, model); Wilcoxon regret vs partial return per (labels, size)."""
-    table: dict[tuple[str, int, str], dict[str, float]] = {}
-    for cell, res in zip(cells, results):
-        table.setdefault((cell["labels"], cell["size"], cell["model"]), {})[cell["mdp"]["name"]] = res[
-            "scaled_return"
-        ]
-    labels = sorted({k[0] for k in table}, key=LABEL_KINDS.index)
-    sizes = sorted({k[1] for k in table})
-    models = sorted({k[2] for k in table}, key=MODELS.index)
-    groups = []
-    for kind in labels:
-        for size in sizes:
-            for model in models:
-                vals = table.get((kind, size, model), {})
-                groups.append(
-                    {
-                        "labels": kind,
-                        "size": size,
-                        "model": model,
-                        **summarize_scaled_returns(list(vals.values())),
-                    }
-                )
-    tests = []
-    if {"regret", "partial_return"} <= set(models):
-        for kind in labels:
-            for size in sizes:
-                reg, pr = table[(kind, size, "regret")], table[(kind, size, "partial_return")]
-                names = sorted(set(reg) & set(pr))
-                x = [reg[n] for n in names]
-                y = [pr[n] for n in names]
-                w = wilcoxon_paired(x, y)
-                s_reg, s_pr = summarize_scaled_returns(x), summarize_scaled_returns(y)
-                tests.append(
-                    {
-                        "labels": kind,
-                        "size": size,
-                        "regret_fraction_near_optimal": s_reg["fraction_near_optimal"],
-                        "partial_return_fraction_near_optimal": s_pr["fraction_near_optimal"],
-                        "regret_at_least_partial_return": bool(
-                            s_reg["fraction_near_optimal"] >= s_pr["fraction_near_optimal"]
-                        ),
-                        "wilcoxon": w.as_dict(),
-                    }
-                )
-    checks: dict[str, Any] = {}
-    if tests:
-        checks = {
-            "regret_at_least_partial_return_everywhere": all(
-                t["regret_at_least_partial_return"] for t in tests
-            ),
-            "n_comparisons": len(tests),
-            "n_significant": sum(t["wilcoxon"]["significant"] for t in tests),
-            "fraction_significant": sum(t["wilcoxon"]["significant"] for t in tests) / len(tests),
-            "n_significant_favouring_regret": sum(
-                t["wilcoxon"]["significant"] and t["wilcoxon"]["n_x_better"] > t["wilcoxon"]["n_y_better"]
-                for t in tests
-            ),
-            "thesis": "regret >= partial return at every size; Wilcoxon p < 0.05 in 86 % of comparisons",
-        }
-    return {
-        "groups": groups,
-        "wilcoxon": tests,
-        "checks": checks,
-        "labels": labels,
-        "sizes": sizes,
-        "models": models,
-    }
+# --------------------------------------------------------------------------- the report
 
 
 def _group(summary: dict[str, Any], kind: str, size: int, model: str) -> dict[str, Any]:
@@ -272,14 +139,14 @@ def plot_fig7(summary: dict[str, Any], path: Path, title: str) -> None:
     for j, kind in enumerate(labels):
         for i, (metric, ylabel) in enumerate(
             (
-                ("fraction_near_optimal", "fraction near-optimal (> 0.9)"),
+                ("fraction_near_optimal", f"fraction near-optimal (> {NEAR_OPTIMAL_THRESHOLD:g})"),
                 ("clipped_mean", "mean scaled return (clipped to [−1, 1])"),
             )
         ):
             ax = axes[i][j]
             for model in models:
                 ys = [_group(summary, kind, n, model)[metric] for n in sizes]
-                ax.plot(sizes, ys, **{k: v for k, v in MODEL_STYLE[model].items()}, linewidth=1.8)
+                ax.plot(sizes, ys, **MODEL_STYLE[model], linewidth=1.8)
             for t in summary["wilcoxon"]:
                 if t["labels"] == kind and t["wilcoxon"]["significant"]:
                     top = max(_group(summary, kind, t["size"], m)[metric] for m in models)
@@ -340,22 +207,6 @@ def format_summary(summary: dict[str, Any], header: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _finished_mdps(
-    out: Path, cells: list[dict[str, Any]], specs: list[dict[str, Any]]
-) -> tuple[list[dict[str, Any]], list[dict[str, Any]], list[dict[str, Any]]]:
-    """The cells and results of the MDPs whose cells are all stored in ``out``."""
-    records = load_finished_cells(out)
-    done = {}
-    for cell in cells:
-        rec = records.get(cell_key(cell))
-        done.setdefault(cell["mdp"]["name"], []).append(None if rec is None else rec["result"])
-    complete = {name for name, res in done.items() if all(r is not None for r in res)}
-    if not complete:
-        raise ValueError(f"--finished-only: no MDP has all its cells finished in {out}")
-    keep = [(c, records[cell_key(c)]["result"]) for c in cells if c["mdp"]["name"] in complete]
-    return [c for c, _ in keep], [r for _, r in keep], [s for s in specs if s["name"] in complete]
-
-
 def run(args: Args) -> int:
     specs, sizes, out = _resolve(args)
     cells = make_cells(args, specs, sizes)
@@ -385,21 +236,13 @@ def _run(
 ) -> int:
     t0 = time.perf_counter()
     if args.finished_only:
-        cells, results, specs = _finished_mdps(out, cells, specs)
+        cells, results, specs = finished_mdps(out, cells, specs)
         config["resolved"]["finished_only"] = {"n_mdps": len(specs), "n_cells": len(cells)}
     else:
         write_config(config)
-        results = run_cells(
-            cells,
-            run_sweep_cell,
-            out,
-            backend=args.backend,
-            n_workers=args.workers,
-            progress=args.progress,
-            desc="sweep",
-        )
+        results = run_experiment_cells(args, cells, SWEEP_CELL, out, "sweep")
     wall = time.perf_counter() - t0
-    summary = aggregate(cells, results)
+    summary = summarize_sweep(cells, results)
     cell_seconds = sum(
         sum(v for k, v in r.items() if k.endswith("_seconds") and k != "setup_seconds") for r in results
     )
@@ -409,7 +252,8 @@ def _run(
         else f"generator seeds {args.seed}…{args.seed + len(specs) - 1}"
     )
     header = (
-        f"Fig. 7 sweep: {len(specs)} MDPs ({source}{'; finished MDPs only' if args.finished_only else ''}), features={args.features}, regret method={args.method}, "
+        f"Fig. 7 sweep: {len(specs)} MDPs ({source}{'; finished MDPs only' if args.finished_only else ''}), "
+        f"features={args.features}, regret method={args.method}, "
         f"labels generated by the regret model, gamma={args.gamma}\n"
         f"{len(cells)} cells; this invocation {wall:.1f} s wall; the cells' own compute {cell_seconds:.1f} s"
     )
@@ -418,9 +262,7 @@ def _run(
         {"config": config, **summary, "wall_seconds_this_run": wall, "cell_seconds_total": cell_seconds},
     )
     plot_fig7(summary, out / "fig7.png", f"{len(specs)} random delivery MDPs, r̂ features: {args.features}")
-    text = format_summary(summary, header)
-    with atomic_open(out / "summary.txt", "w") as f:
-        f.write(text)
-    print(text, end="")
+    write_text(out / "summary.txt", format_summary(summary, header))
+    print(format_summary(summary, header), end="")
     print(f"wrote {out / 'results.json'}, {out / 'fig7.png'}, {out / 'summary.txt'}")
     return 0

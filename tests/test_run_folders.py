@@ -286,7 +286,7 @@ def _processes_in_session(sid: int) -> list[int]:
 
 def test_quick_keeps_explicit_flags() -> None:
     from rlhf_commands import shaping, sweep
-    from rlhf_commands._advantage_cells import resolve_advantage_run
+    from rlhf_commands._advantage import resolve_advantage_run
     from rlhf_commands.absorbing import Args as AbsorbingArgs
 
     specs, sizes, _ = sweep._resolve(sweep.Args(quick=True, sizes=(300, 3000), n_mdps=2))

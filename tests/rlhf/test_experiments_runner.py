@@ -320,11 +320,11 @@ def test_ray_backend_gives_the_process_backends_results(tmp_path):
     cells = sweep.make_cells(args, specs, sizes)
     assert len(cells) == 4
     by_process = run_cells(
-        cells, sweep.run_sweep_cell, tmp_path / "p", backend="process", n_workers=2, progress=False
+        cells, sweep.SWEEP_CELL, tmp_path / "p", backend="process", n_workers=2, progress=False
     )
-    run_cells(cells[:1], sweep.run_sweep_cell, tmp_path / "r", backend="serial", progress=False)
+    run_cells(cells[:1], sweep.SWEEP_CELL, tmp_path / "r", backend="serial", progress=False)
     by_ray = run_cells(
-        cells, sweep.run_sweep_cell, tmp_path / "r", backend="ray", n_workers=2, progress=False
+        cells, sweep.SWEEP_CELL, tmp_path / "r", backend="ray", n_workers=2, progress=False
     )
 
     def science(r):
