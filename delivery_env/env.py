@@ -8,6 +8,7 @@ from typing import Any, Literal, SupportsFloat, get_args
 
 import gymnasium as gym
 import numpy as np
+import scipy.sparse as sp
 from gymnasium import spaces
 from numpy.typing import NDArray
 
@@ -102,7 +103,7 @@ class _Observations:
         return self(np.array([state]))[0]
 
 
-class DeliveryEnv(gym.Env):  # type: ignore[type-arg]
+class DeliveryEnv(gym.Env[Any, np.int64]):
     """
     ## Description
 
@@ -274,7 +275,7 @@ class DeliveryEnv(gym.Env):  # type: ignore[type-arg]
         return self.mdp.transition_matrix
 
     @property
-    def transition_sparse(self) -> Any:
+    def transition_sparse(self) -> sp.csr_matrix:
         """``(S·A, S)`` sparse ``P(s' | s, a)`` (row ``s · A + a``): what large boards plan with."""
         return self.mdp.transition_sparse
 
@@ -360,7 +361,7 @@ class DeliveryEnv(gym.Env):  # type: ignore[type-arg]
             self.render()
         return self._observe.one(s), self._info(s)
 
-    def step(self, action: int) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+    def step(self, action: int | np.integer[Any]) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         if self._state is None:
             raise RuntimeError("DeliveryEnv.step() called before reset(); call env.reset() first")
         a = self._check_action(action)

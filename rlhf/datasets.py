@@ -27,8 +27,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
+from rlhf.arrays import readonly
 from rlhf.io import DEFAULT_LIMITS, ReadLimits, check_int_range, loads_json, read_npz, write_npz
 from rlhf.segments import Segments
 
@@ -40,25 +41,19 @@ _REQUIRED_KEYS = ("format_version", *_ARRAY_KEYS, "metadata")
 _INT64_MAX = int(np.iinfo(np.int64).max)
 
 
-def _readonly(a: NDArray) -> NDArray:
-    a = np.array(a, copy=True)
-    a.flags.writeable = False
-    return a
-
-
 def _json_copy(metadata: Mapping[str, Any], where: str) -> dict[str, Any]:
     if not isinstance(metadata, Mapping):
         raise ValueError(
             f"{where}: metadata must be a mapping (a JSON object), got {type(metadata).__name__}"
         )
     try:
-        out = json.loads(json.dumps(dict(metadata), allow_nan=False))
+        out: dict[str, Any] = json.loads(json.dumps(dict(metadata), allow_nan=False))
     except (TypeError, ValueError) as e:
         raise ValueError(f"{where}: metadata must be JSON-serialisable ({e})") from None
     return out
 
 
-def check_labels(labels: NDArray, where: str = "labels") -> NDArray[np.float64]:
+def check_labels(labels: ArrayLike, where: str = "labels") -> NDArray[np.float64]:
     """Validate preference labels: a 1-D array of finite numbers in ``[0, 1]``; return them as float64.
 
     Raises:
@@ -118,7 +113,7 @@ class PreferenceDataset:
             raise ValueError(
                 f"PreferenceDataset: expected {len(self.first)} labels (one per pair), got {labels.shape[0]}"
             )
-        object.__setattr__(self, "labels", _readonly(labels))
+        object.__setattr__(self, "labels", readonly(labels))
         object.__setattr__(self, "metadata", _json_copy(self.metadata, "PreferenceDataset"))
 
     # ----------------------------------------------------------------- basics

@@ -208,7 +208,7 @@ def _read_header(f: IO[bytes], where: str, limits: ReadLimits) -> tuple[tuple[in
 
 def _read_array(
     f: IO[bytes], where: str, limits: ReadLimits, kinds: frozenset[str], available: int, budget: list[int]
-) -> NDArray:
+) -> NDArray[Any]:
     """Read one ``.npy`` stream holding ``available`` bytes in all (header included), within ``budget``.
 
     The header is checked in this order: its dtype; the size of its data against the limit of one
@@ -302,7 +302,7 @@ def read_npy(
     *,
     limits: ReadLimits = DEFAULT_LIMITS,
     kinds: frozenset[str] = ALLOWED_KINDS,
-) -> NDArray:
+) -> NDArray[Any]:
     """Read one ``.npy`` file safely: a regular file (not a directory, pipe or device), no pickles, a
     parsed and bounded header, only ``kinds`` dtypes, shape × itemsize checked against ``limits`` and
     against the file size before reading.
@@ -328,7 +328,7 @@ def read_npz(
     *,
     limits: ReadLimits = DEFAULT_LIMITS,
     kinds: frozenset[str] = ALLOWED_KINDS,
-) -> dict[str, NDArray]:
+) -> dict[str, NDArray[Any]]:
     """All arrays of an ``.npz`` archive, read safely: the archive must be a regular file (not a
     directory, pipe or device) within ``limits.max_file_bytes``; every member must be a real ``.npy``
     (checked as :func:`read_npy`), stored or deflated, not encrypted, unique; declared sizes and
@@ -373,11 +373,11 @@ def read_npz(
 
 def _read_members(
     zf: zipfile.ZipFile, path: Path, limits: ReadLimits, kinds: frozenset[str]
-) -> dict[str, NDArray]:
+) -> dict[str, NDArray[Any]]:
     import zipfile
     import zlib
 
-    out: dict[str, NDArray] = {}
+    out: dict[str, NDArray[Any]] = {}
     infos = zf.infolist()
     if len(infos) > limits.max_members:
         raise ValueError(f"{path}: {len(infos)} members, more than the limit of {limits.max_members:,}")
@@ -459,7 +459,7 @@ class _CountingReader:
 # --------------------------------------------------------------------------- checks of read values
 
 
-def first_out_of_range(arr: NDArray, low: int, high: int) -> tuple[int, ...] | None:
+def first_out_of_range(arr: NDArray[Any], low: int, high: int) -> tuple[int, ...] | None:
     """The index of the first element of the integer array ``arr`` outside ``[low, high]``, or ``None``.
 
     Compared exactly in the array's own dtype (no cast: uint64 values ≥ 2**63 and bounds beyond the
@@ -483,7 +483,7 @@ def first_out_of_range(arr: NDArray, low: int, high: int) -> tuple[int, ...] | N
     return tuple(int(i) for i in np.argwhere(bad)[0])
 
 
-def check_int_range(arr: NDArray, where: str, low: int, high: int) -> NDArray[np.int64]:
+def check_int_range(arr: NDArray[Any], where: str, low: int, high: int) -> NDArray[np.int64]:
     """Check that ``arr`` holds integers in ``[low, high]`` — compared in the array's own dtype, before
     any cast (:func:`first_out_of_range`) — and return them as int64.
 

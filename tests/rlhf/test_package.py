@@ -43,7 +43,7 @@ def test_rlhf_and_its_learners_import_and_run_without_delivery_env() -> None:
         import numpy as np
         import rlhf
         from rlhf.learners import AdvantageLearner, ExactRegretLearner, RegretLearner
-        import rlhf.models, rlhf.sb3_agents, rlhf.experiments, rlhf.plotting
+        import rlhf.models, rlhf.sb3_agents, rlhf.experiments, rlhf.plotting, rlhf.rollouts, rlhf.teachers
         p = np.zeros((3, 2, 3)); p[0, 0, 1] = p[0, 1, 0] = p[1, 0, 2] = p[1, 1, 0] = 1.0; p[2, :, 2] = 1.0
         phi = np.zeros((3, 2, 3, 2)); phi[1, 0, 2, 1] = 1.0; phi[0, :, :, 0] = phi[1, 1, 0, 0] = 1.0
         phi *= (p > 0)[..., None]
@@ -74,18 +74,8 @@ def test_public_api_is_eager_and_versioned() -> None:
         assert getattr(rlhf, name) is not None, name
 
 
-#: Known exceptions, each with its reason (to be emptied, not grown).
-KNOWN_PRIVATE_IMPORTS = {
-    # Both files are being rewritten on the inputs/run-folder branch (issue 13); make it public there.
-    "experiments/runner.py": "from rlhf.io import _json_default",
-}
-KNOWN_MDP_PROBING = {
-    # Written on the rollouts branch (issue 10) in parallel with the Protocols; the fix is
-    # `isinstance(mdp, SparseTransitions)` (rlhf.types), for that file's owner.
-    "teachers.py": 'getattr(mdp, "transition_sparse", None)',
-}
-#: Written in parallel with this limit (issue 10: rollouts, teachers; issue 13: run folders): to be split there.
-KNOWN_LONG_MODULES = {"rollouts.py", "teachers.py", "experiments/runner.py"}
+#: Being split by its owner (issue 9, the experiments helper): the one file still over the bound.
+KNOWN_LONG_MODULES = {"experiments/runner.py"}
 
 
 def test_no_private_torch_or_numpy_calls_and_no_mdp_probing() -> None:
@@ -93,11 +83,7 @@ def test_no_private_torch_or_numpy_calls_and_no_mdp_probing() -> None:
     (the optional members are declared Protocols in ``rlhf.types``), no private names imported
     across modules."""
     for path in RLHF.rglob("*.py"):
-        name = str(path.relative_to(RLHF))
         text = path.read_text()
-        for known in (KNOWN_PRIVATE_IMPORTS.get(name), KNOWN_MDP_PROBING.get(name)):
-            if known is not None:
-                text = text.replace(known, "")
         assert not re.search(r"\b(torch|np|numpy)\._[a-z]", text), path
         assert not re.search(r"getattr\(\s*mdp", text), path
         assert not re.search(r"from rlhf\.[\w.]+ import [^\n]*\b_[a-z]", text), path
