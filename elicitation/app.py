@@ -35,7 +35,7 @@ import os
 import re
 import sqlite3
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -505,217 +505,242 @@ def _participant_state(p: store.Participant) -> dict[str, Any]:
 # --------------------------------------------------------------------------- routes
 
 
+def _close(_exc: BaseException | None) -> None:
+    db = g.pop("db", None)
+    if db is not None:
+        db.close()
+
+
+def _refused(e: Refused) -> Response:
+    return _error(e.status, e.message, e.headers)
+
+
+def _busy(e: sqlite3.OperationalError) -> Response:
+    # e.g. "database is locked" after the busy timeout; the transaction was rolled back.
+    _app().logger.warning("database error: %s", e)
+    return _error(503, "the study database is busy; nothing was stored, please try again")
+
+
+def _http(e: HTTPException) -> Response:
+    messages = {413: f"the request body is larger than {_app().config['MAX_CONTENT_LENGTH']} bytes"}
+    return _error(e.code or 500, messages.get(e.code or 0, e.description or e.name))
+
+
+def _headers(resp: Response) -> Response:
+    resp.headers.setdefault(
+        "Content-Security-Policy",
+        "default-src 'self'; img-src 'self' data:; style-src 'self'; script-src 'self'; "
+        "form-action 'self'; frame-ancestors 'none'; base-uri 'none'",
+    )
+    resp.headers["X-Content-Type-Options"] = "nosniff"
+    resp.headers["X-Frame-Options"] = "DENY"
+    # Links carry tokens: no Referer to other sites. Same-origin requests keep theirs, and so keep a
+    # real Origin on form posts (under "no-referrer" browsers send "Origin: null").
+    resp.headers["Referrer-Policy"] = "same-origin"
+    if request.endpoint != "static":
+        resp.headers["Cache-Control"] = "no-store"
+    return resp
+
+
+def _guard() -> None:
+    _check_host()
+    if request.method not in ("GET", "HEAD", "OPTIONS"):
+        _check_same_origin()
+    # A body without Content-Length (chunked) is cut at MAX_CONTENT_LENGTH by werkzeug without an
+    # error; read it here and answer 413 if anything is left, instead of parsing a truncated body.
+    # (waitress buffers chunked bodies and sets Content-Length itself; other servers may not.)
+    if request.method == "POST" and request.content_length is None:
+        request.get_data(cache=True, parse_form_data=True)
+        request.stream.read(1)  # raises RequestEntityTooLarge if the limit was reached
+
+
+def healthz() -> Response:
+    return jsonify(ok=True)
+
+
+def index() -> str:
+    ids = {}
+    for field, (name, platform_name) in PLATFORM_FIELDS.items():
+        value = request.args.get(name) or request.args.get(platform_name) or ""
+        ids[field] = value if len(value) <= store.MAX_EXTERNAL_ID_CHARS and value.isprintable() else ""
+    return render_template("index.html", ids=ids, n_pairs=_study().n_pairs)
+
+
+def start() -> Response:
+    p = _new_participant(_platform_ids(request.form))
+    return redirect(url_for("instructions", token=p.token), code=303)  # type: ignore[return-value]
+
+
+def instructions(token: str) -> str:
+    p = store.find_participant(_db(), token)
+    s = _study()
+    return render_template(
+        "instructions.html",
+        p=p,
+        length=s.pool.length,
+        legend=_legend(),
+        path_legend=_path_legend(),
+        board=Markup(board_svg(s.pool.board, uid="map", title="the town map")),
+        check=s.comprehension_check and not p.check_passed,
+        n_pairs=s.n_pairs,
+    )
+
+
+def participant(token: str) -> str:
+    db = _db()
+    p = store.find_participant(db, token)
+    s = _study()
+    if s.comprehension_check and not p.check_passed:
+        return render_template("check.html", p=p, questions=QUESTIONS, wrong=[], given={})
+    items = store.assignments(db, p)
+    todo = [a for a in items if a.choice is None]
+    if not todo:
+        return render_template(
+            "done.html", p=p, n=len(items), completion_url=_completion_url(p.completion_code)
+        )
+    a = todo[0]
+    return render_template(
+        "pair.html",
+        p=p,
+        view=_pair_view(a.pair_id, a.swapped, p.condition),
+        number=len(items) - len(todo) + 1,
+        total=len(items),
+        choices=[(c, CHOICE_LABELS[c]) for c in CHOICES],
+        legend=_legend(),
+        length=s.pool.length,
+    )
+
+
+def check(token: str) -> Response | str:
+    db = _db()
+    p = store.find_participant(db, token)
+    if not _study().comprehension_check or p.check_passed:
+        return redirect(url_for("participant", token=token), code=303)  # type: ignore[return-value]
+    given = {q.key: request.form.get(q.key, "") for q in QUESTIONS}
+    wrong = grade(given)
+    store.record_check(db, p, passed=not wrong)
+    if wrong:
+        return render_template("check.html", p=p, questions=QUESTIONS, wrong=wrong, given=given)
+    return redirect(url_for("participant", token=token), code=303)  # type: ignore[return-value]
+
+
+def answer_form(token: str) -> Response:
+    raw_pair = request.form.get("pair", "")
+    if not _is_ascii_digits(raw_pair) or len(raw_pair) > 9:
+        raise Refused(400, "pair must be an integer pair id")
+    raw_ms = request.form.get("response_ms", "")
+    ms: int | None = int(raw_ms) if _is_ascii_digits(raw_ms) and len(raw_ms) <= 9 else None
+    store.record_answer(
+        _db(),
+        token,
+        int(raw_pair),
+        request.form.get("choice"),
+        ms,
+        check_required=_study().comprehension_check,
+    )
+    return redirect(url_for("participant", token=token), code=303)  # type: ignore[return-value]
+
+
+# --------------------------------------------------------------------------- JSON API
+def api_new_participant() -> tuple[Response, int]:
+    body = _json_body(empty_ok=True)
+    unknown = set(body) - set(PLATFORM_FIELDS)
+    if unknown:
+        raise Refused(400, f"unknown fields {sorted(unknown)}; expected {sorted(PLATFORM_FIELDS)}")
+    p = _new_participant(_platform_ids(body))
+    return jsonify(_participant_state(p)), 201
+
+
+def api_participant(token: str) -> Response:
+    return jsonify(_participant_state(store.find_participant(_db(), token)))
+
+
+def api_answer() -> tuple[Response, int]:
+    body = _json_body()
+    unknown = set(body) - {"participant", "pair", "choice", "response_ms"}
+    if unknown:
+        raise Refused(400, f"unknown fields {sorted(unknown)}")
+    p, answer_id = store.record_answer(
+        _db(),
+        body.get("participant"),
+        body.get("pair"),
+        body.get("choice"),
+        body.get("response_ms"),
+        check_required=_study().comprehension_check,
+    )
+    return jsonify(answer_id=answer_id, pair=body["pair"], choice=body["choice"], condition=p.condition), 201
+
+
+# --------------------------------------------------------------------------- researcher
+def api_summary() -> Response:
+    _check_researcher()
+    return jsonify(store.summary(_db()))
+
+
+def summary() -> str:
+    _check_researcher()
+    s = _study()
+    links = _links()
+    return render_template(
+        "summary.html",
+        counts=store.summary(_db()),
+        titles=CONDITION_TITLES,
+        conditions=CONDITIONS,
+        choices=[(c, CHOICE_LABELS[c]) for c in CHOICES],
+        study=s,
+        export_links={c: _export_link(links, c) for c in CONDITIONS},
+        link_minutes=links.ttl_s // 60,
+    )
+
+
+def export(condition: str) -> Response:
+    signed = _links().verify(condition, request.args.get("expires", ""), request.args.get("sig", ""))
+    if not signed and not _has_researcher_token():
+        raise Refused(
+            403,
+            "this download needs the researcher token, or a fresh link from the summary page "
+            "(links expire after a few minutes)",
+        )
+    if condition not in CONDITIONS:
+        abort(404)
+    from elicitation.export import condition_dataset
+
+    ds = condition_dataset(_study().db_path, condition)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / f"{condition}.npz"
+        ds.save(path)
+        data = path.read_bytes()
+    return Response(
+        data,
+        mimetype="application/octet-stream",
+        headers={"Content-Disposition": f'attachment; filename="{condition}.npz"'},
+    )
+
+
+_ROUTES: tuple[tuple[str, str, Callable[..., Any]], ...] = (
+    ("GET", "/healthz", healthz),
+    ("GET", "/", index),
+    ("POST", "/start", start),
+    ("GET", "/p/<token>/instructions", instructions),
+    ("GET", "/p/<token>", participant),
+    ("POST", "/p/<token>/check", check),
+    ("POST", "/p/<token>/answer", answer_form),
+    ("POST", "/api/participants", api_new_participant),
+    ("GET", "/api/participants/<token>", api_participant),
+    ("POST", "/api/answers", api_answer),
+    ("GET", "/api/summary", api_summary),
+    ("GET", "/summary", summary),
+    ("GET", "/export/<condition>.npz", export),
+)
+"""``(method, rule, view)``: the endpoint of each view is its function name (``url_for("participant")``)."""
+
+
 def _register(app: Flask) -> None:
-    @app.teardown_appcontext
-    def _close(_exc: BaseException | None) -> None:
-        db = g.pop("db", None)
-        if db is not None:
-            db.close()
-
-    @app.errorhandler(Refused)
-    def _refused(e: Refused) -> Response:
-        return _error(e.status, e.message, e.headers)
-
-    @app.errorhandler(sqlite3.OperationalError)
-    def _busy(e: sqlite3.OperationalError) -> Response:
-        # e.g. "database is locked" after the busy timeout; the transaction was rolled back.
-        app.logger.warning("database error: %s", e)
-        return _error(503, "the study database is busy; nothing was stored, please try again")
-
-    @app.errorhandler(HTTPException)
-    def _http(e: HTTPException) -> Response:
-        messages = {413: f"the request body is larger than {app.config['MAX_CONTENT_LENGTH']} bytes"}
-        return _error(e.code or 500, messages.get(e.code or 0, e.description or e.name))
-
-    @app.after_request
-    def _headers(resp: Response) -> Response:
-        resp.headers.setdefault(
-            "Content-Security-Policy",
-            "default-src 'self'; img-src 'self' data:; style-src 'self'; script-src 'self'; "
-            "form-action 'self'; frame-ancestors 'none'; base-uri 'none'",
-        )
-        resp.headers["X-Content-Type-Options"] = "nosniff"
-        resp.headers["X-Frame-Options"] = "DENY"
-        # Links carry tokens: no Referer to other sites. Same-origin requests keep theirs, and so keep a
-        # real Origin on form posts (under "no-referrer" browsers send "Origin: null").
-        resp.headers["Referrer-Policy"] = "same-origin"
-        if request.endpoint != "static":
-            resp.headers["Cache-Control"] = "no-store"
-        return resp
-
-    @app.before_request
-    def _guard() -> None:
-        _check_host()
-        if request.method not in ("GET", "HEAD", "OPTIONS"):
-            _check_same_origin()
-        # A body without Content-Length (chunked) is cut at MAX_CONTENT_LENGTH by werkzeug without an
-        # error; read it here and answer 413 if anything is left, instead of parsing a truncated body.
-        # (waitress buffers chunked bodies and sets Content-Length itself; other servers may not.)
-        if request.method == "POST" and request.content_length is None:
-            request.get_data(cache=True, parse_form_data=True)
-            request.stream.read(1)  # raises RequestEntityTooLarge if the limit was reached
-
-    @app.get("/healthz")
-    def healthz() -> Response:
-        return jsonify(ok=True)
-
-    @app.get("/")
-    def index() -> str:
-        ids = {}
-        for field, (name, platform_name) in PLATFORM_FIELDS.items():
-            value = request.args.get(name) or request.args.get(platform_name) or ""
-            ids[field] = value if len(value) <= store.MAX_EXTERNAL_ID_CHARS and value.isprintable() else ""
-        return render_template("index.html", ids=ids, n_pairs=_study().n_pairs)
-
-    @app.post("/start")
-    def start() -> Response:
-        p = _new_participant(_platform_ids(request.form))
-        return redirect(url_for("instructions", token=p.token), code=303)  # type: ignore[return-value]
-
-    @app.get("/p/<token>/instructions")
-    def instructions(token: str) -> str:
-        p = store.find_participant(_db(), token)
-        s = _study()
-        return render_template(
-            "instructions.html",
-            p=p,
-            length=s.pool.length,
-            legend=_legend(),
-            path_legend=_path_legend(),
-            board=Markup(board_svg(s.pool.board, uid="map", title="the town map")),
-            check=s.comprehension_check and not p.check_passed,
-            n_pairs=s.n_pairs,
-        )
-
-    @app.get("/p/<token>")
-    def participant(token: str) -> str:
-        db = _db()
-        p = store.find_participant(db, token)
-        s = _study()
-        if s.comprehension_check and not p.check_passed:
-            return render_template("check.html", p=p, questions=QUESTIONS, wrong=[], given={})
-        items = store.assignments(db, p)
-        todo = [a for a in items if a.choice is None]
-        if not todo:
-            return render_template(
-                "done.html", p=p, n=len(items), completion_url=_completion_url(p.completion_code)
-            )
-        a = todo[0]
-        return render_template(
-            "pair.html",
-            p=p,
-            view=_pair_view(a.pair_id, a.swapped, p.condition),
-            number=len(items) - len(todo) + 1,
-            total=len(items),
-            choices=[(c, CHOICE_LABELS[c]) for c in CHOICES],
-            legend=_legend(),
-            length=s.pool.length,
-        )
-
-    @app.post("/p/<token>/check")
-    def check(token: str) -> Response | str:
-        db = _db()
-        p = store.find_participant(db, token)
-        if not _study().comprehension_check or p.check_passed:
-            return redirect(url_for("participant", token=token), code=303)  # type: ignore[return-value]
-        given = {q.key: request.form.get(q.key, "") for q in QUESTIONS}
-        wrong = grade(given)
-        store.record_check(db, p, passed=not wrong)
-        if wrong:
-            return render_template("check.html", p=p, questions=QUESTIONS, wrong=wrong, given=given)
-        return redirect(url_for("participant", token=token), code=303)  # type: ignore[return-value]
-
-    @app.post("/p/<token>/answer")
-    def answer_form(token: str) -> Response:
-        raw_pair = request.form.get("pair", "")
-        if not _is_ascii_digits(raw_pair) or len(raw_pair) > 9:
-            raise Refused(400, "pair must be an integer pair id")
-        raw_ms = request.form.get("response_ms", "")
-        ms: int | None = int(raw_ms) if _is_ascii_digits(raw_ms) and len(raw_ms) <= 9 else None
-        store.record_answer(
-            _db(),
-            token,
-            int(raw_pair),
-            request.form.get("choice"),
-            ms,
-            check_required=_study().comprehension_check,
-        )
-        return redirect(url_for("participant", token=token), code=303)  # type: ignore[return-value]
-
-    # ------------------------------------------------------------------ JSON API
-    @app.post("/api/participants")
-    def api_new_participant() -> tuple[Response, int]:
-        body = _json_body(empty_ok=True)
-        unknown = set(body) - set(PLATFORM_FIELDS)
-        if unknown:
-            raise Refused(400, f"unknown fields {sorted(unknown)}; expected {sorted(PLATFORM_FIELDS)}")
-        p = _new_participant(_platform_ids(body))
-        return jsonify(_participant_state(p)), 201
-
-    @app.get("/api/participants/<token>")
-    def api_participant(token: str) -> Response:
-        return jsonify(_participant_state(store.find_participant(_db(), token)))
-
-    @app.post("/api/answers")
-    def api_answer() -> tuple[Response, int]:
-        body = _json_body()
-        unknown = set(body) - {"participant", "pair", "choice", "response_ms"}
-        if unknown:
-            raise Refused(400, f"unknown fields {sorted(unknown)}")
-        p, answer_id = store.record_answer(
-            _db(),
-            body.get("participant"),
-            body.get("pair"),
-            body.get("choice"),
-            body.get("response_ms"),
-            check_required=_study().comprehension_check,
-        )
-        return jsonify(
-            answer_id=answer_id, pair=body["pair"], choice=body["choice"], condition=p.condition
-        ), 201
-
-    # ------------------------------------------------------------------ researcher
-    @app.get("/api/summary")
-    def api_summary() -> Response:
-        _check_researcher()
-        return jsonify(store.summary(_db()))
-
-    @app.get("/summary")
-    def summary() -> str:
-        _check_researcher()
-        s = _study()
-        links = _links()
-        return render_template(
-            "summary.html",
-            counts=store.summary(_db()),
-            titles=CONDITION_TITLES,
-            conditions=CONDITIONS,
-            choices=[(c, CHOICE_LABELS[c]) for c in CHOICES],
-            study=s,
-            export_links={c: _export_link(links, c) for c in CONDITIONS},
-            link_minutes=links.ttl_s // 60,
-        )
-
-    @app.get("/export/<condition>.npz")
-    def export(condition: str) -> Response:
-        signed = _links().verify(condition, request.args.get("expires", ""), request.args.get("sig", ""))
-        if not signed and not _has_researcher_token():
-            raise Refused(
-                403,
-                "this download needs the researcher token, or a fresh link from the summary page "
-                "(links expire after a few minutes)",
-            )
-        if condition not in CONDITIONS:
-            abort(404)
-        from elicitation.export import condition_dataset
-
-        ds = condition_dataset(_study().db_path, condition)
-        with tempfile.TemporaryDirectory() as tmp:
-            path = Path(tmp) / f"{condition}.npz"
-            ds.save(path)
-            data = path.read_bytes()
-        return Response(
-            data,
-            mimetype="application/octet-stream",
-            headers={"Content-Disposition": f'attachment; filename="{condition}.npz"'},
-        )
+    app.teardown_appcontext(_close)
+    app.register_error_handler(Refused, _refused)
+    app.register_error_handler(sqlite3.OperationalError, _busy)
+    app.register_error_handler(HTTPException, _http)
+    app.after_request(_headers)
+    app.before_request(_guard)
+    for method, rule, view in _ROUTES:
+        app.add_url_rule(rule, view_func=view, methods=[method])

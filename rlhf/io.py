@@ -1,5 +1,8 @@
 """Files on disk: atomic writes (a temporary file beside the target, then rename) and safe reads of
-``.npy``/``.npz``/JSON files from others (bounded, no pickles, one ``ValueError`` per problem)."""
+``.npy``/``.npz``/JSON files from others (bounded, no pickles, one ``ValueError`` per problem).
+
+The JSON readers live in :mod:`rlhf.safe_json` and are re-exported here: read files through this module.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +10,6 @@ import contextlib
 import json
 import math
 import os
-import re
 import stat
 import tempfile
 from dataclasses import dataclass
@@ -17,8 +19,29 @@ from typing import IO, TYPE_CHECKING, Any, Iterator
 import numpy as np
 from numpy.typing import NDArray
 
+from rlhf.safe_json import MAX_JSON_CHARS, MAX_JSON_DEPTH, json_depth, loads_json, read_json
+
 if TYPE_CHECKING:
     import zipfile
+
+__all__ = [
+    "ALLOWED_KINDS",
+    "DEFAULT_LIMITS",
+    "MAX_JSON_CHARS",
+    "MAX_JSON_DEPTH",
+    "ReadLimits",
+    "atomic_open",
+    "check_int_range",
+    "first_out_of_range",
+    "json_default",
+    "json_depth",
+    "loads_json",
+    "read_json",
+    "read_npy",
+    "read_npz",
+    "write_json",
+    "write_npz",
+]
 
 
 def _umask() -> int:
@@ -217,28 +240,39 @@ def _read_array(
     """
     start = f.tell()
     shape, fortran, dtype = _read_header(f, where, limits)
-    header_bytes = f.tell() - start
+    held = available - (f.tell() - start)
     _check_dtype(dtype, where, kinds)
+    nbytes = _check_data_size(where, shape, dtype, limits, held, budget[0])
+    budget[0] -= nbytes
+    flat = _read_data(f, where, math.prod(shape), dtype, nbytes)
+    return _native(flat, where).reshape(shape, order="F" if fortran else "C")
+
+
+def _check_data_size(
+    where: str, shape: tuple[int, ...], dtype: np.dtype[Any], limits: ReadLimits, held: int, left: int
+) -> int:
+    """The data size the header declares, checked against the limits, the ``held`` bytes and ``left``."""
     if any(n < 0 for n in shape):
         raise _bad_header(where, f"negative dimension in shape {shape}")
-    count = math.prod(shape)
-    nbytes = count * dtype.itemsize
+    nbytes = math.prod(shape) * dtype.itemsize
     declared = f"header declares shape {shape} of {dtype} ({nbytes:,} bytes)"
     if nbytes > limits.max_array_bytes and limits.max_array_bytes < limits.max_total_bytes:
         raise ValueError(
             f"{where}: {declared}, more than the {limits.max_array_bytes:,}-byte limit of one array"
         )
-    held = available - header_bytes
-    if nbytes > held:
-        raise _data_error(where, "truncated .npy data", nbytes, f"it holds {held:,}")
-    if nbytes < held:
-        raise _data_error(where, "extra bytes after the .npy data", nbytes, f"it holds {held:,}")
-    if nbytes > budget[0]:
+    if nbytes != held:
+        problem = "truncated .npy data" if nbytes > held else "extra bytes after the .npy data"
+        raise _data_error(where, problem, nbytes, f"it holds {held:,}")
+    if nbytes > left:
         raise ValueError(
-            f"{where}: {declared}, more than the {budget[0]:,} bytes left of the "
+            f"{where}: {declared}, more than the {left:,} bytes left of the "
             f"{limits.max_total_bytes:,}-byte limit of all arrays together"
         )
-    budget[0] -= nbytes
+    return nbytes
+
+
+def _read_data(f: IO[bytes], where: str, count: int, dtype: np.dtype[Any], nbytes: int) -> NDArray[Any]:
+    """Exactly ``nbytes`` from ``f`` into a flat array of ``count`` items, in chunks; nothing may follow."""
     flat = np.empty(count, dtype=dtype)
     raw = flat.view(np.uint8).data if count else memoryview(b"")
     pos = 0
@@ -249,18 +283,23 @@ def _read_array(
         pos += got
     if f.read(1):
         raise _data_error(where, "extra bytes after the .npy data", nbytes, "more follow")
+    return flat
+
+
+def _native(flat: NDArray[Any], where: str) -> NDArray[Any]:
+    """Booleans from any nonzero byte (as numpy's own casts read them), native byte order, valid str."""
+    dtype = flat.dtype
     if dtype.kind == "b":
-        flat = flat.view(np.uint8) != 0  # any nonzero byte is True, as numpy's own casts read it
-    elif not dtype.isnative:
+        return np.asarray(flat.view(np.uint8) != 0)
+    if not dtype.isnative:
         flat = flat.astype(dtype.newbyteorder("="))
-    if dtype.kind == "U" and count:
-        codes = flat.view(np.uint32)
-        if int(codes.max()) > 0x10FFFF:  # not a code point: str() of it would fail inside CPython
-            raise ValueError(
-                f"{where}: str array holds {int(codes.max()):#x}, not a Unicode code point (expected at "
-                "most 0x10ffff)"
-            )
-    return flat.reshape(shape, order="F" if fortran else "C")
+    if dtype.kind == "U" and flat.size and int(flat.view(np.uint32).max()) > 0x10FFFF:
+        # Not a code point: str() of it would fail inside CPython.
+        raise ValueError(
+            f"{where}: str array holds {int(flat.view(np.uint32).max()):#x}, not a Unicode code point "
+            "(expected at most 0x10ffff)"
+        )
+    return flat
 
 
 def _data_error(where: str, problem: str, nbytes: int, found: str) -> ValueError:
@@ -374,62 +413,89 @@ def read_npz(
 def _read_members(
     zf: zipfile.ZipFile, path: Path, limits: ReadLimits, kinds: frozenset[str]
 ) -> dict[str, NDArray[Any]]:
-    import zipfile
-    import zlib
-
-    out: dict[str, NDArray[Any]] = {}
     infos = zf.infolist()
     if len(infos) > limits.max_members:
         raise ValueError(f"{path}: {len(infos)} members, more than the limit of {limits.max_members:,}")
+    seen: set[str] = set()
     declared = 0
     for info in infos:
         where = f"{path}: member {info.filename!r}"
-        if info.is_dir() or not info.filename.endswith(".npy"):
-            raise ValueError(f"{where}: not a .npy member (expected only members named <key>.npy)")
-        if info.flag_bits & 0x1:
-            raise ValueError(f"{where}: encrypted member refused (expected plain zip members)")
-        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
-            raise ValueError(
-                f"{where}: compression method {info.compress_type} refused (expected stored or deflated)"
-            )
-        key = info.filename[: -len(".npy")]
-        if key in out:
-            raise ValueError(f"{where}: appears more than once (expected each member name once)")
-        out[key] = np.empty(0)  # placeholder: marks the name as seen
+        _check_member_kind(info, where, seen)
         declared += info.file_size
-        if info.file_size > limits.max_array_bytes + limits.max_header_bytes + 16:
-            raise ValueError(
-                f"{where}: the zip directory declares {info.file_size:,} bytes uncompressed, more than "
-                f"the {limits.max_array_bytes:,}-byte limit of one array"
-            )
-        if declared > limits.max_total_bytes + len(infos) * (limits.max_header_bytes + 16):
-            raise ValueError(
-                f"{where}: the zip directory declares {declared:,} bytes uncompressed for the members up to "
-                f"this one, more than the {limits.max_total_bytes:,}-byte limit of all arrays together"
-            )
-        if (
-            info.compress_type == zipfile.ZIP_DEFLATED
-            and info.file_size > limits.ratio_floor
-            and info.file_size > limits.max_ratio * max(info.compress_size, 1)
-        ):
-            raise ValueError(
-                f"{where}: compression ratio {info.file_size / max(info.compress_size, 1):,.0f}:1 "
-                f"({info.file_size:,} bytes from {info.compress_size:,}) is above the limit of "
-                f"{limits.max_ratio}:1 (a zip bomb?)"
-            )
+        _check_member_size(info, where, limits, declared, len(infos))
     budget = [limits.max_total_bytes]
-    for info in infos:
-        where = f"{path}: member {info.filename!r}"
-        try:
-            with zf.open(info) as member:  # not seekable: _CountingReader gives the position
-                stream: Any = _CountingReader(member)
-                arr = _read_array(stream, where, limits, kinds, info.file_size, budget)
-        except ValueError:
-            raise
-        except (zipfile.BadZipFile, zlib.error, EOFError, OSError, RuntimeError, NotImplementedError) as e:
-            raise ValueError(f"{where}: corrupt or truncated member ({type(e).__name__}: {e})") from None
-        out[info.filename[: -len(".npy")]] = arr
-    return out
+    return {
+        info.filename[: -len(".npy")]: _read_member(
+            zf, info, f"{path}: member {info.filename!r}", limits, kinds, budget
+        )
+        for info in infos
+    }
+
+
+def _check_member_kind(info: zipfile.ZipInfo, where: str, seen: set[str]) -> None:
+    """A plain (stored or deflated, not encrypted) ``<key>.npy`` member whose key is not in ``seen``."""
+    import zipfile
+
+    if info.is_dir() or not info.filename.endswith(".npy"):
+        raise ValueError(f"{where}: not a .npy member (expected only members named <key>.npy)")
+    if info.flag_bits & 0x1:
+        raise ValueError(f"{where}: encrypted member refused (expected plain zip members)")
+    if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+        raise ValueError(
+            f"{where}: compression method {info.compress_type} refused (expected stored or deflated)"
+        )
+    key = info.filename[: -len(".npy")]
+    if key in seen:
+        raise ValueError(f"{where}: appears more than once (expected each member name once)")
+    seen.add(key)
+
+
+def _check_member_size(info: zipfile.ZipInfo, where: str, limits: ReadLimits, declared: int, n: int) -> None:
+    """The sizes the zip directory declares (this member's, ``declared`` for the members up to it, of
+    ``n``) and the member's compression ratio, against ``limits``."""
+    import zipfile
+
+    if info.file_size > limits.max_array_bytes + limits.max_header_bytes + 16:
+        raise ValueError(
+            f"{where}: the zip directory declares {info.file_size:,} bytes uncompressed, more than "
+            f"the {limits.max_array_bytes:,}-byte limit of one array"
+        )
+    if declared > limits.max_total_bytes + n * (limits.max_header_bytes + 16):
+        raise ValueError(
+            f"{where}: the zip directory declares {declared:,} bytes uncompressed for the members up to "
+            f"this one, more than the {limits.max_total_bytes:,}-byte limit of all arrays together"
+        )
+    packed = max(info.compress_size, 1)
+    if (
+        info.compress_type == zipfile.ZIP_DEFLATED
+        and info.file_size > limits.ratio_floor
+        and info.file_size > limits.max_ratio * packed
+    ):
+        raise ValueError(
+            f"{where}: compression ratio {info.file_size / packed:,.0f}:1 ({info.file_size:,} bytes from "
+            f"{info.compress_size:,}) is above the limit of {limits.max_ratio}:1 (a zip bomb?)"
+        )
+
+
+def _read_member(
+    zf: zipfile.ZipFile,
+    info: zipfile.ZipInfo,
+    where: str,
+    limits: ReadLimits,
+    kinds: frozenset[str],
+    budget: list[int],
+) -> NDArray[Any]:
+    import zipfile
+    import zlib
+
+    try:
+        with zf.open(info) as member:  # not seekable: _CountingReader gives the position
+            stream: Any = _CountingReader(member)
+            return _read_array(stream, where, limits, kinds, info.file_size, budget)
+    except ValueError:
+        raise
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, RuntimeError, NotImplementedError) as e:
+        raise ValueError(f"{where}: corrupt or truncated member ({type(e).__name__}: {e})") from None
 
 
 class _CountingReader:
@@ -504,95 +570,3 @@ def check_int_range(arr: NDArray[Any], where: str, low: int, high: int) -> NDArr
             f"{where}: expected integers in [{low}, {high}], found {int(arr[idx])} at index {at}"
         )
     return arr.astype(np.int64)
-
-
-MAX_JSON_CHARS = 1 << 20
-"""Longest JSON text :func:`loads_json` parses (1 Mi characters)."""
-MAX_JSON_DEPTH = 64
-"""Deepest nesting of arrays/objects :func:`loads_json` parses."""
-
-
-def loads_json(
-    data: str | bytes, where: str, *, max_chars: int = MAX_JSON_CHARS, max_depth: int = MAX_JSON_DEPTH
-) -> Any:
-    """``json.loads`` of JSON text (or its UTF-8 bytes, refused undecoded beyond ``4 * max_chars``) from
-    others, size and nesting depth bounded first (no ``RecursionError``, no giant parse); NaN and
-    Infinity are refused.
-
-    Raises:
-        ValueError: naming ``where`` and what was wrong.
-    """
-    if isinstance(data, bytes):
-        if len(data) > 4 * max_chars:
-            raise _json_too_large(where, len(data), max_chars)
-        try:
-            data = data.decode("utf-8")
-        except UnicodeDecodeError as e:
-            raise ValueError(f"{where}: not UTF-8 text ({e.reason} at byte {e.start})") from None
-    if not isinstance(data, str):
-        raise ValueError(f"{where}: expected JSON text, got {type(data).__name__}")
-    if len(data) > max_chars:
-        raise ValueError(
-            f"{where}: JSON text of {len(data):,} characters, more than the limit of {max_chars:,}"
-        )
-    depth = json_depth(data)
-    if depth > max_depth:
-        raise ValueError(f"{where}: JSON nested {depth} levels deep, more than the limit of {max_depth}")
-
-    def refuse(token: str) -> Any:
-        raise ValueError(f"{token} is not a JSON number")
-
-    try:
-        return json.loads(data, parse_constant=refuse)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{where}: not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
-    except (ValueError, RecursionError) as e:
-        raise ValueError(f"{where}: not valid JSON ({e})") from None
-
-
-def _json_too_large(where: str, nbytes: int, max_chars: int) -> ValueError:
-    return ValueError(
-        f"{where}: {nbytes:,} bytes, more than JSON text within the limit of {max_chars:,} characters "
-        "can take"
-    )
-
-
-_JSON_STRING = re.compile(r'"(?:(?=([^"\\]+))\1|\\.)*(")?', re.DOTALL)
-"""A JSON string literal: runs of plain characters, each taken whole (the lookahead and backreference
-make the run atomic, so the scan is linear), or escapes; group 2 is the closing quote, absent where the
-string runs unterminated to the end of the text."""
-
-
-def _drop_closed_string(m: re.Match[str]) -> str:
-    return "" if m.group(2) is not None else m.group(0)
-
-
-def json_depth(text: str) -> int:
-    """The deepest nesting of ``[``/``{`` in JSON ``text``, not counting brackets inside strings.
-
-    Linear in ``len(text)`` (vectorised count). Exact for valid JSON, and never an underestimate for
-    invalid text (an unterminated string's brackets count), so a bound checked with it holds for
-    whatever the parser would accept.
-    """
-    # Remove closed string literals (escapes included), then count brackets with a running sum.
-    bare = _JSON_STRING.sub(_drop_closed_string, text)
-    codes = np.frombuffer(bare.encode("utf-8", "replace"), dtype=np.uint8)
-    step = np.zeros(codes.shape, dtype=np.int64)
-    step[(codes == ord("[")) | (codes == ord("{"))] = 1
-    step[(codes == ord("]")) | (codes == ord("}"))] = -1
-    return int(np.cumsum(step).max(initial=0))
-
-
-def read_json(
-    path: str | os.PathLike[str], *, max_chars: int = MAX_JSON_CHARS, max_depth: int = MAX_JSON_DEPTH
-) -> Any:
-    """Read a JSON file with :func:`loads_json`'s bounds; ``ValueError`` naming the file on any failure."""
-    path = Path(path)
-    try:
-        size = path.stat().st_size
-        if size > 4 * max_chars:
-            raise _json_too_large(str(path), size, max_chars)
-        data = path.read_bytes()
-    except OSError as e:
-        raise ValueError(f"{path}: cannot read ({e.strerror or e})") from None
-    return loads_json(data, str(path), max_chars=max_chars, max_depth=max_depth)

@@ -11,11 +11,16 @@ from __future__ import annotations
 import logging
 import secrets
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from elicitation import PairPool
+    from elicitation.server import ServerSettings
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 WILDCARD = ("0.0.0.0", "::", "")
@@ -113,10 +118,7 @@ def _shown_host(args: Args) -> str:
     return f"[{args.host}]" if ":" in args.host else args.host
 
 
-def run(args: Args) -> int:
-    from elicitation import CONDITIONS, PairPool, create_app
-    from elicitation.server import ServerSettings, make_server
-
+def _check_flags(args: Args) -> None:
     if args.n_pairs < 1:
         raise ValueError(f"--n-pairs: expected at least 1, got {args.n_pairs}")
     if args.max_body_bytes < 1024:
@@ -129,8 +131,13 @@ def run(args: Args) -> int:
     ):
         if value < 0:
             raise ValueError(f"{flag}: expected a whole number >= 0 (0 = no limit), got {value}")
+
+
+def _server_settings(args: Args) -> ServerSettings:
+    from elicitation.server import ServerSettings
+
     try:
-        settings = ServerSettings(
+        return ServerSettings(
             host=args.host,
             port=args.port,
             threads=args.threads,
@@ -141,10 +148,12 @@ def run(args: Args) -> int:
         )
     except ValueError as e:
         raise ValueError(f"--{str(e).replace('_s:', ':').replace('_', '-')}") from None
-    allowed_hosts = _allowed_hosts(args)
-    from elicitation.app import check_completion
 
-    check_completion(args.completion_code, args.completion_url)
+
+def _pool(args: Args) -> tuple[PairPool, str]:
+    """The pair pool (from ``--pairs`` or sampled) and a description of where it came from."""
+    from elicitation import PairPool
+
     if args.pairs is not None:
         pool = PairPool.from_dataset(args.pairs)
         source = str(args.pairs)
@@ -155,6 +164,46 @@ def run(args: Args) -> int:
         source = f"sample_pairs(delivery_task, n={args.pool_size}, seed={args.seed})"
     if args.n_pairs > len(pool):
         raise ValueError(f"--n-pairs {args.n_pairs} is more than the {len(pool)} pairs in {source}")
+    return pool, source
+
+
+def _report(
+    args: Args,
+    port: int,
+    n_pool: int,
+    conditions: Sequence[str],
+    token: str,
+    allowed_hosts: Sequence[str] | None,
+) -> None:
+    """The links (participant, summary), what to run afterwards, and warnings about exposure."""
+    base = f"http://{_shown_host(args)}:{port}"
+    print(f"study database : {args.db}  ({n_pool} pairs in the pool, {args.n_pairs} per participant)")
+    print(
+        f"conditions     : {', '.join(conditions)}; comprehension check {'on' if args.comprehension_check else 'off'}"
+    )
+    print(f"participant link: {base}/")
+    print(f"summary (keep private): {base}/summary?token={token}")
+    print(f"export afterwards: python train.py elicit-export --db {args.db} --out DIR")
+    if args.host not in LOOPBACK:
+        print(
+            f"warning: listening on {args.host or 'every interface'}: anyone who can reach this machine on "
+            f"port {port} can take part",
+            file=sys.stderr,
+        )
+    if allowed_hosts is None:
+        print("warning: --allowed-host '*': any Host header is accepted", file=sys.stderr)
+
+
+def run(args: Args) -> int:
+    from elicitation import CONDITIONS, create_app
+    from elicitation.app import check_completion
+    from elicitation.server import make_server
+
+    _check_flags(args)
+    settings = _server_settings(args)
+    allowed_hosts = _allowed_hosts(args)
+    check_completion(args.completion_code, args.completion_url)
+    pool, source = _pool(args)
     token = args.token if args.token is not None else secrets.token_urlsafe(24)
     conditions = CONDITIONS if args.condition == "random" else (args.condition,)
     app = create_app(
@@ -178,22 +227,7 @@ def run(args: Args) -> int:
     logging.getLogger("elicitation.access").setLevel(logging.INFO)
     server = None if args.dry_run else make_server(app, settings)
     port = args.port if server is None else server.port
-    base = f"http://{_shown_host(args)}:{port}"
-    print(f"study database : {args.db}  ({len(pool)} pairs in the pool, {args.n_pairs} per participant)")
-    print(
-        f"conditions     : {', '.join(conditions)}; comprehension check {'on' if args.comprehension_check else 'off'}"
-    )
-    print(f"participant link: {base}/")
-    print(f"summary (keep private): {base}/summary?token={token}")
-    print(f"export afterwards: python train.py elicit-export --db {args.db} --out DIR")
-    if args.host not in LOOPBACK:
-        print(
-            f"warning: listening on {args.host or 'every interface'}: anyone who can reach this machine on "
-            f"port {port} can take part",
-            file=sys.stderr,
-        )
-    if allowed_hosts is None:
-        print("warning: --allowed-host '*': any Host header is accepted", file=sys.stderr)
+    _report(args, port, len(pool), conditions, token, allowed_hosts)
     sys.stdout.flush()
     if server is None:
         return 0

@@ -64,6 +64,91 @@ def docs_pool() -> PairPool:
     return PairPool(big.board, big.first[idx], big.second[idx])
 
 
+def _instructions(page, condition: str, tmp_path: Path) -> None:
+    """The money rules, and this condition's numbers only."""
+    text = page.inner_text("main")
+    for rule in ("$1 of gas", "costs $2", "+$50", "−$50", "the delivery ends"):
+        assert rule in text
+    assert ("OPPORTUNITY COST" in text) == (condition == "regret")
+    assert ("SCORE" in text) == (condition != "no-stats")
+    if condition == "regret":
+        page.screenshot(path=str(tmp_path / "elicitation_instructions.png"), full_page=True)
+    page.click("#continue")
+
+
+def _comprehension_check(page) -> None:
+    """A wrong attempt is refused, then a correct one passes."""
+    page.check(f"input[name='{QUESTIONS[0].key}'][value='50']")
+    for q in QUESTIONS[1:]:
+        page.check(f"input[name='{q.key}'][value='{q.correct}']")
+    page.click("#submit-check")
+    assert "not right yet" in page.inner_text("main")
+    assert page.locator("fieldset.wrong").count() == 1
+    for q in QUESTIONS:
+        page.check(f"input[name='{q.key}'][value='{q.correct}']")
+    page.click("#submit-check")
+
+
+#: What each segment's statistics box must say, per condition (no box at all without statistics).
+STATS_SHOWN = {
+    "no-stats": (),
+    "sum-of-rewards": ("SCORE", "$"),
+    "regret": ("BEST POSSIBLE SCORE FROM START", "OPPORTUNITY COST"),
+}
+
+
+def _answer_pairs(page, condition: str, shot: Path) -> None:
+    """Every pair shows two boards with their segments and this condition's statistics; answered in turn."""
+    for k, choice in enumerate(CHOICE_SEQUENCE):
+        assert f"Pair {k + 1} of {len(CHOICE_SEQUENCE)}" in page.inner_text("header")
+        assert page.locator("svg.board").count() == 2
+        assert page.locator("svg.board g.segment").count() == 2
+        stats = page.locator("dl.stats").all_inner_texts()
+        words = STATS_SHOWN[condition]
+        assert len(stats) == (2 if words else 0), stats
+        assert all(w in s for s in stats for w in words), stats
+        if k == 0:
+            page.screenshot(path=str(shot), full_page=True)
+        page.click(f"#choice-{choice}")
+
+
+def _end_page(page, redirect: bool, completed: list[str]) -> str:
+    """The thank-you page and its completion code; with a platform URL, the redirect to it."""
+    assert "Thank you" in page.inner_text("main")
+    code = page.inner_text("#completion-code")
+    if redirect:  # the end page sends the participant back to the platform by itself
+        assert code == "C0DE1234"
+        assert page.get_attribute("#completion-link", "href") == PROLIFIC.format(completion_code=code)
+        page.wait_for_url("https://app.prolific.com/**", timeout=15_000)
+        assert completed == [PROLIFIC.format(completion_code=code)]
+    else:
+        assert page.locator("#completion-link").count() == 0
+    return code
+
+
+def _check_stored(db: Path, condition: str, code: str) -> None:
+    """The answers in the database (timed by the page's script) and in the export."""
+    stored = rows(
+        db,
+        "SELECT x.condition, x.choice, x.response_ms, p.external_id, p.completion_code, "
+        "p.check_attempts FROM answers x JOIN participants p ON p.id = x.participant_id ORDER BY x.id",
+    )
+    assert [r[1] for r in stored] == CHOICE_SEQUENCE
+    assert {r[0] for r in stored} == {condition}
+    assert all(r[2] is not None and r[2] >= 0 for r in stored)  # the page's script timed each answer
+    assert {(r[3], r[4], r[5]) for r in stored} == {("browser-test", code, 2)}
+    ds = condition_dataset(db, condition)
+    assert ds.labels.tolist() == [1.0, 0.0, 0.5, 1.0]  # "can't tell" left out
+    assert ds.metadata["excluded_cant_tell"] == 1
+
+
+def _update_screenshots(tmp_path: Path, shot: Path) -> None:
+    DOCS_IMG.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(shot, DOCS_IMG / shot.name)
+    if (tmp_path / "elicitation_instructions.png").exists():
+        shutil.copyfile(tmp_path / "elicitation_instructions.png", DOCS_IMG / "elicitation_instructions.png")
+
+
 @pytest.mark.parametrize("condition", CONDITIONS)
 def test_a_participant_goes_through_the_study_in_a_browser(browser, docs_pool, condition, tmp_path):
     db = tmp_path / "study.sqlite"
@@ -95,74 +180,14 @@ def test_a_participant_goes_through_the_study_in_a_browser(browser, docs_pool, c
         with ServerThread(app) as server:
             page.goto(server.url + "/?PROLIFIC_PID=browser-test")
             page.click("#start")
-            # Instructions: the money rules, and this condition's numbers only.
-            text = page.inner_text("main")
-            for rule in ("$1 of gas", "costs $2", "+$50", "−$50", "the delivery ends"):
-                assert rule in text
-            assert ("OPPORTUNITY COST" in text) == (condition == "regret")
-            assert ("SCORE" in text) == (condition != "no-stats")
-            if condition == "regret":
-                page.screenshot(path=str(tmp_path / "elicitation_instructions.png"), full_page=True)
-            page.click("#continue")
-            # Comprehension check: a wrong attempt is refused, then a correct one passes.
-            page.check(f"input[name='{QUESTIONS[0].key}'][value='50']")
-            for q in QUESTIONS[1:]:
-                page.check(f"input[name='{q.key}'][value='{q.correct}']")
-            page.click("#submit-check")
-            assert "not right yet" in page.inner_text("main")
-            assert page.locator("fieldset.wrong").count() == 1
-            for q in QUESTIONS:
-                page.check(f"input[name='{q.key}'][value='{q.correct}']")
-            page.click("#submit-check")
-            # The pairs.
-            for k, choice in enumerate(CHOICE_SEQUENCE):
-                assert f"Pair {k + 1} of {len(CHOICE_SEQUENCE)}" in page.inner_text("header")
-                assert page.locator("svg.board").count() == 2
-                assert page.locator("svg.board g.segment").count() == 2
-                stats = page.locator("dl.stats").all_inner_texts()
-                if condition == "no-stats":
-                    assert stats == []
-                elif condition == "sum-of-rewards":
-                    assert len(stats) == 2 and all("SCORE" in s and "$" in s for s in stats)
-                else:
-                    assert len(stats) == 2
-                    assert all(
-                        "BEST POSSIBLE SCORE FROM START" in s and "OPPORTUNITY COST" in s for s in stats
-                    )
-                if k == 0:
-                    page.screenshot(path=str(shot), full_page=True)
-                page.click(f"#choice-{choice}")
-            assert "Thank you" in page.inner_text("main")
-            code = page.inner_text("#completion-code")
-            if redirect:  # the end page sends the participant back to the platform by itself
-                assert code == "C0DE1234"
-                assert page.get_attribute("#completion-link", "href") == PROLIFIC.format(completion_code=code)
-                page.wait_for_url("https://app.prolific.com/**", timeout=15_000)
-                assert completed == [PROLIFIC.format(completion_code=code)]
-            else:
-                assert page.locator("#completion-link").count() == 0
+            _instructions(page, condition, tmp_path)
+            _comprehension_check(page)
+            _answer_pairs(page, condition, shot)
+            code = _end_page(page, redirect, completed)
     finally:
         page.close()
     assert not console_errors, console_errors  # e.g. a CSP violation
-
-    stored = rows(
-        db,
-        "SELECT x.condition, x.choice, x.response_ms, p.external_id, p.completion_code, "
-        "p.check_attempts FROM answers x JOIN participants p ON p.id = x.participant_id ORDER BY x.id",
-    )
-    assert [r[1] for r in stored] == CHOICE_SEQUENCE
-    assert {r[0] for r in stored} == {condition}
-    assert all(r[2] is not None and r[2] >= 0 for r in stored)  # the page's script timed each answer
-    assert {(r[3], r[4], r[5]) for r in stored} == {("browser-test", code, 2)}
-    ds = condition_dataset(db, condition)
-    assert ds.labels.tolist() == [1.0, 0.0, 0.5, 1.0]  # "can't tell" left out
-    assert ds.metadata["excluded_cant_tell"] == 1
-
+    _check_stored(db, condition, code)
     assert shot.stat().st_size > 10_000
     if os.environ.get("UPDATE_SCREENSHOTS") == "1":
-        DOCS_IMG.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(shot, DOCS_IMG / shot.name)
-        if (tmp_path / "elicitation_instructions.png").exists():
-            shutil.copyfile(
-                tmp_path / "elicitation_instructions.png", DOCS_IMG / "elicitation_instructions.png"
-            )
+        _update_screenshots(tmp_path, shot)
