@@ -4,7 +4,8 @@
 Every ``eval_freq`` environment steps it takes the agent's current greedy policy as an ``(S, A)``
 table and scores it exactly (:class:`rlhf.evaluation.PolicyEvaluator`, a linear solve, no rollouts)
 under the true reward — whatever reward the agent is trained on (a learned ``r̂``, ``Â*``, ...). It
-records ``eval/scaled_return`` and ``eval/average_return`` on the model's logger and keeps the curve
+records ``eval/scaled_return`` and ``eval/mean_reward`` (SB3's ``EvalCallback`` key; here the exact
+average true return over the start states) on the model's logger and keeps the curve
 (:attr:`~PolicyEvaluationCallback.timesteps`, :attr:`~PolicyEvaluationCallback.scaled_returns`).
 
 How the greedy policy is read from the model:
@@ -17,16 +18,21 @@ How the greedy policy is read from the model:
 * or any ``policy_fn(model) -> (S, A)`` you pass.
 
 :func:`area_above_curve` (AAC, thesis Fig. 10) summarises a curve's sample efficiency.
+:func:`folderless_logger` is the SB3 logger the package uses when the caller gives no folder: SB3's own
+default (``configure(None, ...)``) creates an empty ``SB3-<date>`` folder in the system temp directory
+on every run.
 """
 
 from __future__ import annotations
 
+import sys
 from collections import deque
 from typing import Any, Callable, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import HumanOutputFormat, KVWriter, Logger
 
 from rlhf.evaluation import PolicyEvaluator
 from rlhf.planning import GREEDY_TIE_TOL, greedy_policy, scaled_return
@@ -39,7 +45,18 @@ __all__ = [
     "TrueRewardCallback",
     "area_above_curve",
     "current_policy_table",
+    "folderless_logger",
 ]
+
+
+def folderless_logger(verbose: int = 0) -> Logger:
+    """An SB3 logger that writes no files: the table on stdout if ``verbose >= 1``, else nothing.
+
+    What :class:`~rlhf.qlearning.QLearning` and :func:`~rlhf.sb3_agents.train_sb3` use when the caller
+    names neither a logger nor a TensorBoard folder (SB3 would make an ``SB3-<date>`` temp folder).
+    """
+    formats: list[KVWriter] = [HumanOutputFormat(sys.stdout)] if verbose >= 1 else []
+    return Logger(folder=None, output_formats=formats)
 
 
 @runtime_checkable

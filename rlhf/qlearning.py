@@ -42,6 +42,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.utils import configure_logger
 from stable_baselines3.common.vec_env import VecEnv
 
+from rlhf.callbacks import TqdmCallback, folderless_logger
 from rlhf.persistence import atomic_folder, read_arrays, read_config, write_folder
 from rlhf.planning import GREEDY_TIE_TOL, greedy_policy
 from rlhf.policies import TabularPolicy, observation_to_states
@@ -174,9 +175,13 @@ class QLearning:
     # ------------------------------------------------------------------ SB3-like plumbing
     @property
     def logger(self) -> Logger:
-        """SB3 logger (configured on the first ``learn`` unless :meth:`set_logger` was called)."""
+        """SB3 logger (configured on the first ``learn`` unless :meth:`set_logger` was called).
+
+        Without a logger or ``tensorboard_log`` it writes no files (:func:`rlhf.callbacks.folderless_logger`:
+        stdout if ``verbose``, else nothing), so no ``SB3-<date>`` temp folder is made.
+        """
         if self._logger is None:
-            self._logger = configure_logger(self.verbose, None, "", True)
+            self._logger = folderless_logger(self.verbose)
         return self._logger
 
     def set_logger(self, logger: Logger) -> None:
@@ -214,8 +219,6 @@ class QLearning:
         else:
             cb = callback
         if progress_bar:
-            from rlhf.callbacks import TqdmCallback
-
             cb = CallbackList([cb, TqdmCallback(total=total, desc="Q-learning")])
         # SB3 callbacks read num_timesteps, logger and get_env() from their model: duck-typed here.
         cb.init_callback(cast("BaseAlgorithm", self))
@@ -288,8 +291,10 @@ class QLearning:
         if interval < 1:
             raise ValueError(f"log_interval: expected a positive number of episodes, got {log_interval}")
         if not self._custom_logger:
-            self._logger = configure_logger(
-                self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps
+            self._logger = (
+                folderless_logger(self.verbose)
+                if self.tensorboard_log is None
+                else configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
             )
         if reset_num_timesteps:
             self.num_timesteps = 0

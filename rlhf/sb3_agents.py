@@ -34,7 +34,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecEnv
 
-from rlhf.callbacks import TqdmCallback, TrueRewardCallback
+from rlhf.callbacks import TqdmCallback, TrueRewardCallback, folderless_logger
 from rlhf.wrappers import LearnedReward, LearnedRewardWrapper
 
 __all__ = [
@@ -149,7 +149,9 @@ def train_sb3(
         tb_log_name: TensorBoard run name (default: the algorithm's name).
         progress_bar: show a tqdm bar.
         logger: an SB3 logger to use instead of one configured from ``tensorboard_log`` (e.g.
-            ``configure(folder, ["tensorboard", "csv"])``).
+            ``configure(folder, ["tensorboard", "csv"])``). With neither, nothing is written to disk
+            (:func:`rlhf.callbacks.folderless_logger`; SB3's default would make an ``SB3-<date>`` temp
+            folder).
         torch_threads: torch intra-op threads while training, restored afterwards (1 is fastest for
             these tiny networks and avoids oversubscribing a shared CPU); None leaves torch's setting.
         verbose: SB3 verbosity.
@@ -178,6 +180,8 @@ def train_sb3(
         tensorboard_log=None if tensorboard_log is None else str(tensorboard_log),
         **params,
     )
+    if logger is None and tensorboard_log is None:
+        logger = folderless_logger(verbose)
     if logger is not None:
         model.set_logger(logger)
     all_callbacks: list[BaseCallback] = [TrueRewardCallback(), *(callbacks or [])]

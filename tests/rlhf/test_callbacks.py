@@ -14,6 +14,7 @@ from rlhf.callbacks import (
     TrueRewardCallback,
     area_above_curve,
     current_policy_table,
+    folderless_logger,
 )
 from rlhf.evaluation import PolicyEvaluator
 from rlhf.policies import GreedyAdvantagePolicy
@@ -201,3 +202,32 @@ def test_sb3_ppo_budget_and_unknown_algorithm(make_env, evaluator) -> None:
     assert callback.timesteps[0] == 0 and callback.timesteps[-1] == model.num_timesteps
     with pytest.raises(ValueError, match="algorithm"):
         train_sb3("a2c", make_env, 10)  # type: ignore[arg-type]
+
+
+def test_no_sb3_temp_folder_without_a_logger(
+    make_env, evaluator, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Q-learning and SB3 PPO/DQN run with no logger and no TensorBoard folder, silent and verbose:
+    nothing appears in the temp dir (SB3's own default makes an empty SB3-<date> folder per run), and
+    verbose still prints the logger's table."""
+    import tempfile
+
+    temp = tmp_path / "tmp"
+    temp.mkdir()
+    monkeypatch.setenv("TMPDIR", str(temp))
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
+    monkeypatch.setattr(tempfile, "tempdir", None)
+    assert Path(tempfile.gettempdir()) == temp
+    for verbose in (0, 1):
+        QLearning(make_env(), seed=0, verbose=verbose, log_interval=2).learn(
+            300, callback=PolicyEvaluationCallback(evaluator, eval_freq=100)
+        )
+        QLearning(make_env(), seed=0, verbose=verbose).logger.record("x", 1.0)
+        train_sb3(
+            "ppo", make_env, 128, seed=0, verbose=verbose, n_envs=2, n_steps=64, batch_size=64, n_epochs=1
+        )
+        train_sb3("dqn", make_env, 200, seed=0, verbose=verbose, learning_starts=50)
+    printed = capsys.readouterr().out
+    assert "exploration_rate" in printed and "n_updates" in printed  # Q-learning's and SB3's tables
+    assert not list(temp.glob("SB3-*")), list(temp.iterdir())
+    assert folderless_logger().dir is None and folderless_logger(1).output_formats
