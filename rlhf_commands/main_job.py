@@ -37,16 +37,22 @@ the same file (run times live in ``timing.json``).
 The folder belongs to this command (another command's ``--out`` is refused) and is locked while the
 job runs. Each finished learner and RL run is kept in ``phases/`` keyed by the flags, so a rerun after
 Ctrl-C (or a crash) resumes with the phases not yet done and writes the same ``results.json``.
+
+``--seeds 0 1 2`` runs the whole job once per seed, each in ``<out>/seed<k>/`` (a complete single-seed
+run folder, resumable on its own), then writes ``<out>/results.json`` with every method's mean over
+seeds and a 95 % Student-t band (:mod:`rlhf.aggregate`) beside the per-seed values, and
+``<out>/curves.png`` with mean lines and shaded bands (default name ``main-seeds0-1-2``).
 """
 
 from __future__ import annotations
 
 import math
 import shutil
+import signal
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -59,10 +65,11 @@ from stable_baselines3.common.logger import configure
 import delivery_env  # noqa: F401  (registers the env ids)
 from delivery_env import delivery_task
 from delivery_env.mdp import DeliveryMDP
+from rlhf.aggregate import BAND_DESCRIPTION, aggregate_methods, seed_band
 from rlhf.callbacks import PolicyEvaluationCallback, area_above_curve
 from rlhf.evaluation import PolicyEvaluator
 from rlhf.experiments.runner import PhaseCache, RunInterrupted, run_folder
-from rlhf.io import write_json, write_npz
+from rlhf.io import read_json, write_json, write_npz
 from rlhf.labelers import make_synthetic_dataset
 from rlhf.learners import AdvantageLearner, ExactRegretLearner, PartialReturnLearner, RegretLearner
 from rlhf.plotting import BoardPanel, plot_board_heatmaps, plot_learning_curves
@@ -111,8 +118,12 @@ class Args:
     """Transitions per segment (the thesis uses 3)."""
     exclude_absorbing: bool = False
     """Resample segments that contain transitions from the absorbing state (thesis Figs. 8-9)."""
-    seed: int = 0
-    """Seed of everything: segments, labels, learner initialisation, Q-learning, SB3."""
+    seed: int | None = None
+    """Seed of everything: segments, labels, learner initialisation, Q-learning, SB3 (default 0)."""
+    seeds: tuple[int, ...] | None = None
+    """Several seeds (e.g. --seeds 0 1 2; not with --seed): the whole job once per seed, each in
+    <out>/seed<k>/, and <out>/results.json and curves.png with the mean over seeds and a 95% Student-t
+    confidence band. Default name main-seeds<k1>-<k2>-..."""
     advantage_steps: int | None = None
     """Optimisation steps of the Â* learner (full-batch Adam); default: the learner's own."""
     reward_steps: int | None = None
@@ -131,7 +142,7 @@ class Args:
     eval_freq: int = 1000
     """Environment steps between evaluations of the greedy policy (learning-curve resolution)."""
     name: str | None = None
-    """Run name; default main-seed<seed>."""
+    """Run name; default main-seed<seed> (main-seeds<k1>-<k2>-... with --seeds)."""
     out: Path | None = None
     """Run folder; default runs/<name>/. A rerun with the same flags resumes (finished phases are kept
     in phases/); another command's run folder is refused."""
@@ -145,6 +156,17 @@ def _check(args: Args) -> None:
             raise ValueError(f"--{name.replace('_', '-')}: expected an integer >= {minimum}, got {value!r}")
 
     positive_int("n_pairs", args.n_pairs, 2)
+    if args.seed is not None:
+        positive_int("seed", args.seed, 0)
+    if args.seeds is not None:
+        if args.seed is not None:
+            raise ValueError("--seed and --seeds: give one of them (--seeds 0 1 2 runs seeds 0, 1 and 2)")
+        for value in args.seeds:
+            positive_int("seeds", value, 0)
+        if len(args.seeds) < 2 or len(set(args.seeds)) != len(args.seeds):
+            raise ValueError(
+                f"--seeds: expected at least 2 distinct seeds, got {list(args.seeds)} (use --seed for one)"
+            )
     positive_int("segment_length", args.segment_length)
     for name in ("advantage_steps", "reward_steps"):
         if getattr(args, name) is not None:
@@ -213,6 +235,9 @@ def _phase_names(args: Args) -> list[str]:
 
 def run(args: Args) -> int:
     _check(args)
+    if args.seeds is not None:
+        return _run_seeds(args)
+    args = replace(args, seed=0 if args.seed is None else args.seed)
     name = args.name or f"main-seed{args.seed}"
     out = Path(args.out) if args.out is not None else Path("runs") / name
     with run_folder(out, "main") as folder:
@@ -220,7 +245,7 @@ def run(args: Args) -> int:
         for stale in ("results.json", "timing.json"):
             (out / stale).unlink(missing_ok=True)
         folder.write_config({"name": name, **asdict(args), "out": str(out), "env_id": ENV_ID})
-        settings = {k: v for k, v in asdict(args).items() if k not in ("name", "out", "progress")}
+        settings = {k: v for k, v in asdict(args).items() if k not in ("name", "out", "progress", "seeds")}
         cache = PhaseCache(out, {**settings, "env_id": ENV_ID}, version=PHASES_VERSION)
         names = _phase_names(args)
         stored = [n for n in names if cache.stored(n)]
@@ -346,7 +371,6 @@ def _run(args: Args, name: str, out: Path, cache: PhaseCache) -> int:
             }
 
     # ---------------------------------------------------------------- RL behaviours
-    curves: dict[str, tuple[NDArray, NDArray]] = {}
     q_tables: dict[str, NDArray[np.float64]] = {}
     rewards: dict[str, LinearFeatureReward | RewardTable | None] = {
         "true_reward": None,
@@ -378,7 +402,7 @@ def _run(args: Args, name: str, out: Path, cache: PhaseCache) -> int:
             break
         with _Phase(timing, key, f"Q-learning on {text}, {args.rl_steps} env steps", cache):
             ran = cache.run(key, q_learning(key, rewards[reward]))
-            _record_curve(methods, curves, policies, key, ran)
+            _record_curve(methods, policies, key, ran)
             q_tables[f"q_table_{key}"] = ran["q_table"]
 
     if args.sb3_algorithm != "none" and args.sb3_steps > 0:
@@ -392,7 +416,7 @@ def _run(args: Args, name: str, out: Path, cache: PhaseCache) -> int:
         with _Phase(
             timing, key, f"SB3 {args.sb3_algorithm.upper()} on r̂ (regret), {args.sb3_steps} env steps", cache
         ):
-            _record_curve(methods, curves, policies, key, cache.run(key, sb3_phase))
+            _record_curve(methods, policies, key, cache.run(key, sb3_phase))
 
     # ---------------------------------------------------------------- artefacts
     with _Phase(timing, "artefacts", f"writing {out}"):
@@ -412,20 +436,7 @@ def _run(args: Args, name: str, out: Path, cache: PhaseCache) -> int:
             **q_tables,
             **{f"policy_{k}": v for k, v in policies.items()},
         )
-        plot_learning_curves(
-            {LABELS[k]: v for k, v in curves.items()},
-            out / "curves.png",
-            levels={
-                LABELS["greedy_advantage"]: methods["greedy_advantage"]["scaled_return"],
-                LABELS["value_iteration_regret_reward"]: methods["value_iteration_regret_reward"][
-                    "scaled_return"
-                ],
-            },
-            title=(
-                f"Delivery task: behaviour from Â* and r̂ learned from {args.n_pairs} {args.noise} "
-                f"{args.label_model} preferences (seed {args.seed})"
-            ),
-        )
+        _plot_curves(out / "curves.png", methods, args, f"seed {args.seed}")
         _heatmaps(out / "heatmaps.png", mdp, board, evaluator, advantage, regret_w, partial_w, policies)
         results: dict[str, Any] = {
             "name": name,
@@ -440,6 +451,79 @@ def _run(args: Args, name: str, out: Path, cache: PhaseCache) -> int:
     write_json(out / "timing.json", timing)
     _print_summary(methods, learn_info, results["max_advantage_mean"], out, timing["total"])
     return 0
+
+
+def _run_seeds(args: Args) -> int:
+    """``--seeds``: the single-seed job per seed in ``<out>/seed<k>/``, then the aggregate over seeds."""
+    seeds = list(args.seeds or ())
+    name = args.name or "main-seeds" + "-".join(str(k) for k in seeds)
+    out = Path(args.out) if args.out is not None else Path("runs") / name
+    per_seed = len(_phase_names(args))
+    t_start = time.perf_counter()
+    with run_folder(out, "main") as folder:
+        for stale in ("results.json", "timing.json"):
+            (out / stale).unlink(missing_ok=True)
+        folder.write_config({"name": name, **asdict(args), "out": str(out), "env_id": ENV_ID})
+        runs: list[dict[str, Any]] = []
+        for i, seed in enumerate(seeds):
+            print(f"\n=== seed {seed} ({i + 1} of {len(seeds)}) in {out / f'seed{seed}'}", flush=True)
+            try:
+                run(replace(args, seed=seed, seeds=None, name=f"{name}-seed{seed}", out=out / f"seed{seed}"))
+                runs.append(read_json(out / f"seed{seed}" / "results.json"))
+            except KeyboardInterrupt as e:
+                done = i * per_seed + (e.done if isinstance(e, RunInterrupted) else 0)
+                raise RunInterrupted(
+                    done,
+                    len(seeds) * per_seed,
+                    out,
+                    unit="phases",
+                    signum=getattr(e, "signum", signal.SIGINT),
+                ) from None
+        max_adv = seed_band([r["max_advantage_mean"] for r in runs])
+        results: dict[str, Any] = {
+            "name": name,
+            "seeds": seeds,
+            "band": BAND_DESCRIPTION,
+            "runs": {str(k): f"seed{k}" for k in seeds},
+            "optimal_return": runs[0]["optimal_return"],
+            "random_return": runs[0]["random_return"],
+            "max_advantage_mean": max_adv.mean,
+            "max_advantage_mean_band": [max_adv.low, max_adv.high],
+            "methods": aggregate_methods([r["methods"] for r in runs]),
+        }
+        label = f"seeds {', '.join(map(str, seeds))}: mean, shaded 95% t-interval"
+        _plot_curves(out / "curves.png", results["methods"], args, label)
+        write_json(out / "results.json", results)
+        write_json(out / "timing.json", {"total": round(time.perf_counter() - t_start, 3)})
+    _print_seed_summary(results["methods"], seeds, out)
+    return 0
+
+
+def _plot_curves(path: Path, methods: dict[str, dict[str, Any]], args: Args, seeds: str) -> None:
+    """``curves.png`` from a ``results.json`` methods table; bands where it has them (``--seeds``)."""
+    curves, bands = {}, {}
+    for key, m in methods.items():
+        if "curve" in m:
+            curves[LABELS[key]] = (np.asarray(m["curve"]["steps"]), np.asarray(m["curve"]["scaled_return"]))
+            if "low" in m["curve"]:
+                bands[LABELS[key]] = (np.asarray(m["curve"]["low"]), np.asarray(m["curve"]["high"]))
+    level_keys = ("greedy_advantage", "value_iteration_regret_reward")
+    plot_learning_curves(
+        curves,
+        path,
+        levels={LABELS[k]: methods[k]["scaled_return"] for k in level_keys},
+        bands=bands,
+        level_bands={
+            LABELS[k]: (methods[k]["scaled_return_band"][0], methods[k]["scaled_return_band"][1])
+            for k in level_keys
+            if "scaled_return_band" in methods[k]
+        },
+        band_label="95% Student-t interval of the mean over seeds (curves clipped to [-1, 1] first)",
+        title=(
+            f"Delivery task: behaviour from Â* and r̂ learned from {args.n_pairs} {args.noise} "
+            f"{args.label_model} preferences ({seeds})"
+        ),
+    )
 
 
 def _train_sb3(args: Args, evaluator: PolicyEvaluator, weights: NDArray[np.float64], folder: Path):  # type: ignore[no-untyped-def]
@@ -476,13 +560,11 @@ def _fresh(folder: Path) -> None:
 
 def _record_curve(
     methods: dict[str, dict[str, Any]],
-    curves: dict[str, tuple[NDArray, NDArray]],
     policies: dict[str, NDArray[np.float64]],
     key: str,
     ran: dict[str, Any],
 ) -> None:
     steps, scaled = ran["steps"], ran["scaled"]
-    curves[key] = (steps, scaled)
     policies[key] = ran["final_policy"]
     methods[key] = {
         "scaled_return": float(scaled[-1]),
@@ -546,6 +628,20 @@ def _heatmaps(
             "H house, ~ mud; lower case: on mud)"
         ),
     )
+
+
+def _print_seed_summary(methods: dict[str, dict[str, Any]], seeds: list[int], out: Path) -> None:
+    width = max(len(k) for k in methods)
+    print(f"\nover seeds {', '.join(map(str, seeds))}: mean [95% t-interval]")
+    print(f"{'method':<{width}}  {'env steps':>9}  {'scaled return':>28}  {'AAC':>6}")
+    print("-" * (width + 51))
+    for key, m in methods.items():
+        low, high = m["scaled_return_band"]
+        aac = "-" if m["aac"] is None else f"{m['aac']:.4f}"
+        band = f"{m['scaled_return']:.4f} [{low:.4f}, {high:.4f}]"
+        print(f"{key:<{width}}  {m['env_steps']:>9}  {band:>28}  {aac:>6}")
+    print(f"wrote {out}/ (results.json, curves.png; each seed's full run in seed<k>/)")
+    sys.stdout.flush()
 
 
 def _print_summary(

@@ -171,3 +171,90 @@ def test_ctrl_c_then_resume_gives_the_same_results(
     assert (out / "results.json").read_text() == (runs[0] / "results.json").read_text()
     # Every logger was given explicitly: no empty SB3-<date> folder in the system temp dir.
     assert not list(temp.glob("SB3-*"))
+
+
+def test_seeds_flag_errors(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    for flags, expected in (
+        (["--seed", "1", "--seeds", "0", "1"], "error: --seed and --seeds: give one of them"),
+        (
+            ["--seeds", "3"],
+            "error: --seeds: expected at least 2 distinct seeds, got [3] (use --seed for one)",
+        ),
+        (["--seeds", "0", "0"], "error: --seeds: expected at least 2 distinct seeds, got [0, 0]"),
+        (["--seeds", "0", "-1"], "error: --seeds: expected an integer >= 0, got -1"),
+        (["--seed", "-1"], "error: --seed: expected an integer >= 0, got -1"),
+    ):
+        assert train.main([*flags, "--out", str(tmp_path / "bad")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(expected), err
+    assert not (tmp_path / "bad").exists()
+
+
+def test_seeds_ctrl_c_resume_and_aggregate(
+    runs: tuple[Path, Path],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """--seeds 0 1: each seed is a full single-seed run in seed<k>/ (seed 0's results equal a --seed 0
+    run's); Ctrl-C in seed 1 keeps seed 0 and seed 1's finished phases, the same command resumes; the
+    top-level results.json holds each method's mean, its 95% t-band and the per-seed values."""
+    import rlhf_commands.main_job as main_job
+    from rlhf.aggregate import seed_band
+
+    real_learn = main_job.QLearning.learn
+    calls = []
+
+    def interrupted_learn(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        if len(calls) == 5 + 2:  # seed 0's five runs, then seed 1's second
+            raise KeyboardInterrupt
+        return real_learn(self, *args, **kwargs)
+
+    out = tmp_path / "seeds"
+    flags = [f"--{k.replace('_', '-')}={v}" for k, v in TINY.items() if k != "progress"] + ["--no-progress"]
+    flags += ["--seeds", "0", "1", "--out", str(out)]
+    monkeypatch.setattr(main_job.QLearning, "learn", interrupted_learn)
+    assert train.main(flags) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert (
+        err[-1]
+        == f"interrupted: 13 of 18 phases done and kept in {out}; run the same command again to resume"
+    )
+    assert not (out / "results.json").exists() and (out / "seed0" / "results.json").is_file()
+
+    monkeypatch.setattr(main_job.QLearning, "learn", real_learn)
+    assert train.main(flags) == 0
+    captured = capsys.readouterr()
+    assert "resuming: 9 of 9 phases already done in" in captured.err
+    assert "resuming: 4 of 9 phases already done in" in captured.err
+    assert "over seeds 0, 1: mean [95% t-interval]" in captured.out
+
+    per_seed = [json.loads((out / f"seed{k}" / "results.json").read_text()) for k in (0, 1)]
+    single = json.loads((runs[0] / "results.json").read_text())
+    assert per_seed[0]["methods"] == single["methods"]  # seed 0 of --seeds is the --seed 0 run
+    assert per_seed[0]["methods"] != per_seed[1]["methods"]
+    results = json.loads((out / "results.json").read_text())
+    assert results["seeds"] == [0, 1] and results["runs"] == {"0": "seed0", "1": "seed1"}
+    assert "Student-t" in results["band"]
+    assert set(results["methods"]) == set(single["methods"])
+    for key, m in results["methods"].items():
+        values = [r["methods"][key]["scaled_return"] for r in per_seed]
+        band = seed_band(values)
+        assert m["per_seed"]["scaled_return"] == values
+        assert m["scaled_return"] == pytest.approx(band.mean)
+        assert m["scaled_return_band"] == pytest.approx([band.low, band.high])
+        assert m["env_steps"] == per_seed[0]["methods"][key]["env_steps"]
+        if key in ZERO_SAMPLE:
+            assert m["aac"] is None and m["aac_band"] is None and "curve" not in m
+        else:
+            assert m["aac"] == pytest.approx(np.mean([r["methods"][key]["aac"] for r in per_seed]))
+            curve = m["curve"]
+            assert curve["steps"] == per_seed[0]["methods"][key]["curve"]["steps"]
+            clipped = np.clip([r["methods"][key]["curve"]["scaled_return"] for r in per_seed], -1, 1)
+            np.testing.assert_allclose(curve["scaled_return"], clipped.mean(axis=0))
+            assert np.all(np.array(curve["low"]) <= np.array(curve["scaled_return"]) + 1e-12)
+            assert np.all(np.array(curve["high"]) >= np.array(curve["scaled_return"]) - 1e-12)
+    assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    config = json.loads((out / "config.json").read_text())
+    assert config["command"] == "main" and config["seeds"] == [0, 1] and config["seed"] is None
