@@ -60,6 +60,7 @@ def plot_learning_curves(
     bands: dict[str, tuple[NDArray[Any], NDArray[Any]]] | None = None,
     level_bands: dict[str, tuple[float, float]] | None = None,
     band_label: str = "band",
+    finals: dict[str, tuple[float, tuple[float, float] | None]] | None = None,
     title: str = "Scaled return under the true reward",
     clip: tuple[float, float] = (-1.0, 1.0),
     xlabel: str = "environment steps",
@@ -68,9 +69,9 @@ def plot_learning_curves(
     a side panel gives every method's final value on its own row.
 
     Curves that coincide (several methods converged to 1, or clipped at the bottom) stay apart: each
-    has its own colour and marker shape, and the markers are staggered (curve ``i`` marks evaluations
-    ``i, i + k, i + 2k, …`` of ``k`` curves), so a shared stretch of line shows alternating markers;
-    level lines have their own dash style and staggered markers too. The right panel ("final value")
+    has its own colour and marker shape, and the markers are staggered (of ``n`` lines, curves then
+    level lines, line ``i`` marks evaluations ``i, i + n, i + 2n, …``), so a shared stretch of line
+    shows each method's marker in turn; level lines have their own dash style too. The right panel ("final value")
     puts each method on a separate row, so equal values read as equal, not as one line.
 
     Args:
@@ -81,6 +82,8 @@ def plot_learning_curves(
             interval over seeds, :func:`rlhf.aggregate.curve_band`).
         level_bands: ``label -> (low, high)``: a shaded band around that level line.
         band_label: what the shading is, for the legend (e.g. ``"95% t-interval over 3 seeds"``).
+        finals: ``label -> (value, (low, high) or None)`` for the final-value panel, where it should
+            not be the curve's last point (e.g. the mean of unclipped per-seed values) or the level.
         title: figure title.
         clip: y values are clipped to this range for display (scaled returns are unbounded below);
             the axis label says so, and the side panel prints the unclipped final values.
@@ -101,9 +104,10 @@ def plot_learning_curves(
     low, high = clip
     plt = pyplot()
     fig, (ax, side) = plt.subplots(1, 2, figsize=(15, 6.5), gridspec_kw={"width_ratios": [2.6, 1.0]})
-    rows = _draw_curves(ax, data, clip)
+    n_lines = len(data) + len(levels)
+    rows = _draw_curves(ax, data, clip, n_lines)
     grid = np.unique(np.concatenate([x for _, x, _, _ in data])) if data else np.array([])
-    rows[:0] = _draw_levels(ax, levels, level_bands, grid, len(data), clip)
+    rows[:0] = _draw_levels(ax, levels, level_bands, grid, (len(data), n_lines), clip)
     if any(band is not None for *_, band in data) or level_bands:
         ax.fill_between([], [], [], color="gray", alpha=0.25, label=f"shaded: {band_label}")
     ax.axhline(1.0, color="lightgray", linewidth=0.8, zorder=0)
@@ -116,6 +120,8 @@ def plot_learning_curves(
     # Below the axes: curves sit at the top (1) and the bottom (clipped at `low`), where an inside
     # legend would hide them.
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, fontsize=8, frameon=False)
+    finals = finals or {}
+    rows = [(r[0], *finals[r[0]], r[3], r[4]) if r[0] in finals else r for r in rows]
     _draw_final_values(side, rows, clip)
     return save_figure(fig, path)
 
@@ -151,9 +157,10 @@ def _curve_data(
     return data
 
 
-def _draw_curves(ax: Any, data: list[_Curve], clip: tuple[float, float]) -> list[_Row]:
-    """Each curve in its colour and marker, markers staggered by curve; bands shaded."""
-    k = max(len(data), 1)
+def _draw_curves(ax: Any, data: list[_Curve], clip: tuple[float, float], n_lines: int) -> list[_Row]:
+    """Each curve in its colour and marker; curve ``i`` of ``n_lines`` lines marks evaluations
+    ``i, i + n_lines, …`` (no two lines mark the same evaluation); bands shaded."""
+    k = max(n_lines, 1)
     rows: list[_Row] = []
     for i, (label, x, y, band) in enumerate(data):
         color, marker = f"C{i % 10}", _MARKERS[i % len(_MARKERS)]
@@ -181,12 +188,13 @@ def _draw_levels(
     levels: dict[str, float],
     level_bands: dict[str, tuple[float, float]],
     grid: NDArray[np.float64],
-    n_curves: int,
+    lines: tuple[int, int],
     clip: tuple[float, float],
 ) -> list[_Row]:
-    """Level lines in their own dash style, with markers offset from the curves' and each other's."""
+    """Level lines in their own dash style; level ``j`` after ``n_curves`` curves (of ``n_lines`` lines)
+    marks grid points ``n_curves + j, … + n_lines, …``, where no curve has a marker."""
     rows: list[_Row] = []
-    k = max(n_curves, 1)
+    n_curves, n_lines = lines
     for j, (label, value) in enumerate(levels.items()):
         style, color = _LEVEL_STYLES[j % len(_LEVEL_STYLES)], _LEVEL_COLORS[j % len(_LEVEL_COLORS)]
         marker = _LEVEL_MARKERS[j % len(_LEVEL_MARKERS)]
@@ -194,7 +202,7 @@ def _draw_levels(
         text = f"{label} = {value:.4f}"
         width = 2.0 if j == 0 else 1.3
         if grid.size:
-            every = (int((k + j) * max(grid.size // (3 * k + 3), 1)) % grid.size, max(grid.size // 6, 1))
+            every = ((n_curves + j) % grid.size, n_lines)
             ax.plot(
                 grid,
                 np.full(grid.size, y_level),
@@ -235,7 +243,7 @@ def _draw_final_values(ax: Any, rows: list[_Row], clip: tuple[float, float]) -> 
     ax.set_ylim(-0.7, len(rows) - 0.3)
     ax.axvline(1.0, color="lightgray", linewidth=0.8, zorder=0)
     ax.axvline(0.0, color="lightgray", linewidth=0.8, zorder=0)
-    ax.set_xlabel(f"final scaled return (dot clipped to [{low:g}, {high:g}]; text: exact)", fontsize=8)
+    ax.set_xlabel(f"final scaled return (dot clipped to [{low:g}, {high:g}]; text: unclipped)", fontsize=8)
     ax.set_title("final value of each method", fontsize=10)
     ax.yaxis.tick_right()
     ax.grid(True, axis="x", alpha=0.3)

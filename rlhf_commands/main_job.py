@@ -519,6 +519,10 @@ def _plot_curves(path: Path, methods: dict[str, dict[str, Any]], args: Args, see
             if "scaled_return_band" in methods[k]
         },
         band_label="95% Student-t interval of the mean over seeds (curves clipped to [-1, 1] first)",
+        finals={
+            LABELS[k]: (m["scaled_return"], m.get("scaled_return_band") and tuple(m["scaled_return_band"]))
+            for k, m in methods.items()
+        },
         title=(
             f"Delivery task: behaviour from Â* and r̂ learned from {args.n_pairs} {args.noise} "
             f"{args.label_model} preferences ({seeds})"
