@@ -258,3 +258,32 @@ def test_seeds_ctrl_c_resume_and_aggregate(
     assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     config = json.loads((out / "config.json").read_text())
     assert config["command"] == "main" and config["seeds"] == [0, 1] and config["seed"] is None
+
+
+def test_tensorboard_and_csv_use_sb3_keys(runs: tuple[Path, Path]) -> None:
+    """Evaluation logs as SB3's eval/mean_reward (beside eval/scaled_return), time as SB3's
+    time/time_elapsed (CSV; SB3 keeps it out of TensorBoard too), and PPO on r̂ logs the true-reward
+    rollout mean beside its learned-reward one."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out, _ = runs
+
+    def scalars(method: str) -> set[str]:
+        acc = EventAccumulator(str(out / "tensorboard" / method))
+        acc.Reload()
+        return set(acc.Tags()["scalars"])
+
+    def csv_keys(method: str) -> set[str]:
+        return set((out / "tensorboard" / method / "progress.csv").read_text().splitlines()[0].split(","))
+
+    for method in ("q_learning_true_reward", "q_learning_regret_reward", "ppo_regret_reward"):
+        tags = scalars(method)
+        assert {"eval/mean_reward", "eval/scaled_return", "rollout/ep_rew_mean"} <= tags, (method, tags)
+        assert "time/time_elapsed" in csv_keys(method)
+        assert not {"eval/average_return", "time/elapsed_s"} & (tags | csv_keys(method))
+    assert "rollout/ep_true_rew_mean" in scalars("ppo_regret_reward")
+    assert "rollout/ep_true_rew_mean" in scalars("q_learning_regret_reward")  # learned reward: true one too
+    ppo = EventAccumulator(str(out / "tensorboard" / "ppo_regret_reward"))
+    ppo.Reload()
+    true_means = [e.value for e in ppo.Scalars("rollout/ep_true_rew_mean")]
+    assert true_means and all(np.isfinite(true_means))

@@ -179,6 +179,8 @@ def test_logging_to_csv_and_tensorboard(mdp, make_env, tmp_path: Path) -> None:
         "rollout/ep_true_rew_mean",
         "rollout/exploration_rate",
         "time/total_timesteps",
+        "time/time_elapsed",  # SB3's key (not time/elapsed_s)
+        "time/fps",
     }
     assert keys <= set(header)
     assert len(lines) > 3
