@@ -198,9 +198,68 @@ class TabularEnv(gym.Env[int, int]):
         )
 
 
+class StateEnv(TabularEnv):
+    """A :class:`TabularEnv` with what the rollout layer can use when an env offers it: ``info["state"]``
+    on reset and step, ``start_state_options(s)`` (``rlhf.rollouts.StartStateEnv``),
+    ``state_observations(states)`` (``rlhf.rollouts.TabularObservations``) and the MDP's arrays as
+    attributes (so ``PolicyEvaluator.from_mdp(env.unwrapped)`` works).
+
+    Observations: ``"index"`` (``Discrete(S)``) or ``"one_hot"`` (``Box`` float32 ``(S,)``)."""
+
+    def __init__(
+        self, mdp: TinyMDP, max_episode_steps: int | None = None, observation: str = "index"
+    ) -> None:
+        super().__init__(mdp, max_episode_steps)
+        if observation not in ("index", "one_hot"):
+            raise ValueError(f"observation: expected 'index' or 'one_hot', got {observation!r}")
+        self.observation = observation
+        if observation == "one_hot":
+            self.observation_space = gym.spaces.Box(0.0, 1.0, (mdp.n_states,), np.float32)  # type: ignore[assignment]
+
+    def state_observations(self, states: NDArray[np.integer] | None = None) -> NDArray[Any]:
+        idx = np.arange(self.mdp.n_states) if states is None else np.asarray(states, dtype=np.int64)
+        return idx if self.observation == "index" else np.eye(self.mdp.n_states, dtype=np.float32)[idx]
+
+    def start_state_options(self, state: int) -> dict[str, Any]:
+        return {"start_state": int(state)}
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        s, _ = super().reset(seed=seed, options=options)
+        return self.state_observations(np.array(s))[()], {"state": s}
+
+    def step(self, action: int) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        s2, reward, terminated, truncated, info = super().step(action)
+        return self.state_observations(np.array(s2))[()], reward, terminated, truncated, {**info, "state": s2}
+
+    transition_matrix = property(lambda self: self.mdp.transition_matrix)
+    feature_matrix = property(lambda self: self.mdp.feature_matrix)
+    terminal_mask = property(lambda self: self.mdp.terminal_mask)
+    initial_state_dist = property(lambda self: self.mdp.initial_state_dist)
+    reward_weights = property(lambda self: self.mdp.reward_weights)
+    reward_matrix = property(lambda self: self.mdp.reward_matrix)
+
+
+#: A registered id of a :class:`StateEnv` on :func:`grid_mdp` (for code that takes an env id, e.g.
+#: ``train_dqn_oracle``); keyword arguments ``slip``, ``observation``, ``max_episode_steps``.
+GRID_ENV_ID = "rlhf_tests/Grid-v0"
+
+
+def make_grid_env(
+    slip: float = 0.0, observation: str = "index", max_episode_steps: int | None = 50
+) -> StateEnv:
+    return StateEnv(grid_mdp(slip=slip), max_episode_steps, observation)
+
+
+if GRID_ENV_ID not in gym.registry:
+    gym.register(GRID_ENV_ID, entry_point=make_grid_env, disable_env_checker=True)
+
+
 @pytest.fixture(scope="session")
 def mdps() -> SimpleNamespace:
-    """The builders: ``random_mdp``, ``chain_mdp``, ``random_arrays``, ``grid_mdp``, ``TabularEnv``, ``TinyMDP``."""
+    """The builders: ``random_mdp``, ``chain_mdp``, ``random_arrays``, ``grid_mdp``, ``TabularEnv``,
+    ``StateEnv``, ``make_grid_env`` (registered as ``GRID_ENV_ID``), ``TinyMDP``."""
     return SimpleNamespace(
         TinyMDP=TinyMDP,
         random_mdp=random_mdp,
@@ -208,5 +267,8 @@ def mdps() -> SimpleNamespace:
         random_arrays=random_arrays,
         grid_mdp=grid_mdp,
         TabularEnv=TabularEnv,
+        StateEnv=StateEnv,
+        make_grid_env=make_grid_env,
+        GRID_ENV_ID=GRID_ENV_ID,
         GRID_MOVES=GRID_MOVES,
     )

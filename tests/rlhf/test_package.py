@@ -170,3 +170,14 @@ def test_as_tabular_mdp_refuses_bad_mdps(mdps) -> None:
     )
     with pytest.raises(ValueError, match="reward_weights"):
         as_tabular_mdp(nan_w)
+
+
+def test_the_rlhf_tests_do_not_use_the_domain() -> None:
+    """``rlhf``'s tests run on the hand-made MDPs and envs of ``tests/rlhf/conftest.py``; what only the
+    delivery domain pins down is tested in ``tests/delivery_env``."""
+    # The delivery-grid importer's tests, moving with the importer (issue 9, the experiments helper).
+    known = {"test_human.py"}
+    domain = re.compile(r"^\s*(import delivery_env|from delivery_env)|delivery_env[/]", re.MULTILINE)
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        if path.name not in known:
+            assert not domain.search(path.read_text()), path.name

@@ -12,8 +12,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import delivery_env  # noqa: F401  (registers the ids)
-from delivery_env import Board, DeliveryEnv
 from rlhf.datasets import PreferenceDataset
 from rlhf.evaluation import PolicyEvaluator
 from rlhf.planning import max_entropy_optimal_policy, value_iteration
@@ -31,21 +29,21 @@ from rlhf.rollouts import (
     same_start_segments,
 )
 
-# A 2 x 4 board whose goal is reached in a few steps, so episodes terminate often.
-SMALL = Board.from_strings(["..~G", ".C.S"])
+
+@pytest.fixture(scope="module")
+def grid(mdps):
+    """``grid(slip=0.0, observation="index" | "one_hot", max_episode_steps=50)``: a ``StateEnv`` on the
+    conftest's 4 x 5 gridworld (two pits and a goal, so episodes terminate often)."""
+    return mdps.make_grid_env
 
 
-def small_env(**kw) -> gym.Env:
-    return gym.make("delivery_env/Delivery-v0", board=SMALL, **kw)
-
-
-def check_dynamics(seg: RolloutSegments, env: DeliveryEnv) -> None:
-    """Every real transition follows the (deterministic) MDP; absorbing ones follow SPEC §1."""
+def check_dynamics(seg: RolloutSegments, env) -> None:
+    """Every real transition is possible in the MDP and pays its features; absorbing ones follow SPEC §1."""
     mdp = env.mdp
     s, a, s2 = seg.states[:, :-1], seg.actions, seg.states[:, 1:]
     real = ~seg.absorbing
-    np.testing.assert_array_equal(s2[real], mdp.next_states[s[real], a[real], 0])
-    np.testing.assert_array_equal(seg.infos["features"][real], mdp.next_features[s[real], a[real], 0])
+    assert np.all(mdp.transition_matrix[s[real], a[real], s2[real]] > 0)
+    np.testing.assert_array_equal(seg.infos["features"][real], mdp.feature_matrix[s[real], a[real], s2[real]])
     np.testing.assert_allclose(seg.rewards, seg.infos["features"] @ mdp.reward_weights)
     np.testing.assert_array_equal(seg.terminated, real & mdp.terminal_mask[s2])
     assert np.all(mdp.terminal_mask[s[seg.absorbing]]) and np.all(s2[seg.absorbing] == s[seg.absorbing])
@@ -55,26 +53,29 @@ def check_dynamics(seg: RolloutSegments, env: DeliveryEnv) -> None:
     )
 
 
-@pytest.mark.parametrize("observation", ["index", "coordinates", "local_image"])
-def test_trajectories_follow_the_env(observation: str) -> None:
-    env = small_env(observation=observation)
+@pytest.mark.parametrize("observation", ["index", "one_hot"])
+def test_trajectories_follow_the_env(grid, observation: str) -> None:
+    env = grid(observation=observation, max_episode_steps=None)
     trajs = collect_trajectories(env, None, 300, np.random.default_rng(0))
     assert sum(len(t) for t in trajs) == 300
     assert all(t.terminated for t in trajs[:-1]) and not trajs[-1].terminated
     u = env.unwrapped
     for t in trajs:
-        np.testing.assert_array_equal(t.states[1:], u.mdp.next_states[t.states[:-1], t.actions, 0])
+        assert np.all(u.transition_matrix[t.states[:-1], t.actions, t.states[1:]] > 0)
+        np.testing.assert_array_equal(
+            t.infos["features"], u.feature_matrix[t.states[:-1], t.actions, t.states[1:]]
+        )
         np.testing.assert_array_equal(t.observations, u.state_observations(t.states))
         assert u.terminal_mask[t.states[-1]] == t.terminated
         assert not u.terminal_mask[t.states[:-1]].any()
 
 
-def test_same_seed_same_bytes_and_vec_env() -> None:
+def test_same_seed_same_bytes_and_vec_env(grid) -> None:
     from stable_baselines3.common.env_util import make_vec_env
 
     def run(seed: int, vec: bool) -> RolloutSegments:
         rng = np.random.default_rng(seed)
-        env = make_vec_env(small_env, n_envs=3) if vec else small_env(slip=0.3)
+        env = make_vec_env(grid, n_envs=3) if vec else grid(slip=0.3)
         first, second = collect_pairs(env, None, 40, rng, n_steps=300)
         return RolloutSegments.concatenate([first, second])
 
@@ -85,11 +86,11 @@ def test_same_seed_same_bytes_and_vec_env() -> None:
         assert not np.array_equal(a.states, c.states)
     vec_seg = run(1, True)
     assert vec_seg.metadata["pairing"] == "random"  # a VecEnv cannot be reset into a state
-    check_dynamics(vec_seg, small_env().unwrapped)
+    check_dynamics(vec_seg, grid().unwrapped)
 
 
-def test_fragments_are_windows_with_absorbing_padding() -> None:
-    env = small_env()
+def test_fragments_are_windows_with_absorbing_padding(grid) -> None:
+    env = grid(max_episode_steps=None)
     rng = np.random.default_rng(1)
     trajs = collect_trajectories(env, None, 400, rng)
     seg = fragment(trajs, 2000, rng, length=4)
@@ -105,8 +106,8 @@ def test_fragments_are_windows_with_absorbing_padding() -> None:
     check_dynamics(no_pad, env.unwrapped)
 
 
-def test_truncated_episodes_are_never_padded() -> None:
-    env = gym.make("delivery_env/Delivery-v0", max_episode_steps=2)
+def test_truncated_episodes_are_never_padded(grid) -> None:
+    env = grid(max_episode_steps=2)
     trajs = collect_trajectories(env, None, 400, np.random.default_rng(0))
     assert max(len(t) for t in trajs) == 2
     assert any(t.terminated for t in trajs) and not all(t.terminated for t in trajs)
@@ -119,8 +120,8 @@ def test_truncated_episodes_are_never_padded() -> None:
     assert not short.absorbing.any()
 
 
-def test_same_start_pairs() -> None:
-    env = small_env(slip=0.2, observation="coordinates")
+def test_same_start_pairs(grid) -> None:
+    env = grid(slip=0.2, observation="one_hot")
     first, second = collect_pairs(env, None, 300, np.random.default_rng(2), length=3)
     assert first.metadata["pairing"] == second.metadata["pairing"] == "same_start"
     np.testing.assert_array_equal(first.states[:, 0], second.states[:, 0])
@@ -134,13 +135,14 @@ def test_same_start_pairs() -> None:
     assert (rand_first.states[:, 0] != rand_second.states[:, 0]).any()
 
 
-def test_same_start_needs_a_start_state_env() -> None:
+def test_same_start_needs_a_start_state_env(grid, mdps) -> None:
     from stable_baselines3.common.env_util import make_vec_env
 
     with pytest.raises(ValueError, match=r"same-start pairs need a gymnasium\.Env whose unwrapped env"):
-        collect_pairs(
-            make_vec_env(small_env, n_envs=2), None, 10, np.random.default_rng(0), pairing="same_start"
-        )
+        collect_pairs(make_vec_env(grid, n_envs=2), None, 10, np.random.default_rng(0), pairing="same_start")
+    plain = mdps.TabularEnv(mdps.grid_mdp(), max_episode_steps=50)  # no start_state_options, no info["state"]
+    first, _ = collect_pairs(plain, None, 20, np.random.default_rng(0))
+    assert first.metadata["pairing"] == "random" and first.states is None
     cart = gym.make("CartPole-v1")
     first, _ = collect_pairs(cart, None, 20, np.random.default_rng(0))  # auto: random
     assert first.metadata["pairing"] == "random" and first.states is None and first.observation_shape == (4,)
@@ -163,10 +165,10 @@ def test_random_pairs_never_pair_a_segment_with_itself() -> None:
         random_pairs(1, 3, np.random.default_rng(0))
 
 
-def test_policies_with_the_sb3_predict_contract() -> None:
+def test_policies_with_the_sb3_predict_contract(grid) -> None:
     from stable_baselines3 import PPO
 
-    env = small_env()
+    env = grid()
     u = env.unwrapped
     vi = value_iteration(u.transition_matrix, u.reward_matrix, u.terminal_mask, 0.999)
     greedy = TabularPolicy(max_entropy_optimal_policy(vi.q_values))
@@ -178,12 +180,12 @@ def test_policies_with_the_sb3_predict_contract() -> None:
     acts = np.concatenate([t.actions for t in noisy])
     sts = np.concatenate([t.states[:-1] for t in noisy])
     assert 0.2 < np.mean(acts != best[sts]) < 0.5  # ε/2 ... ε of the actions differ from greedy
-    coords = small_env(observation="coordinates")
-    model = PPO("MlpPolicy", coords, n_steps=64, batch_size=32, seed=0, device="cpu")
+    one_hot = grid(observation="one_hot")
+    model = PPO("MlpPolicy", one_hot, n_steps=64, batch_size=32, seed=0, device="cpu")
     seg = fragment(
-        collect_trajectories(coords, model, 100, np.random.default_rng(0)), 10, np.random.default_rng(1)
+        collect_trajectories(one_hot, model, 100, np.random.default_rng(0)), 10, np.random.default_rng(1)
     )
-    assert seg.observation_shape == (2,)
+    assert seg.observation_shape == (20,)
 
     class Bad:
         def predict(self, observation, state=None, episode_start=None, deterministic=False):
@@ -195,7 +197,7 @@ def test_policies_with_the_sb3_predict_contract() -> None:
         collect_trajectories(env, object(), 5, np.random.default_rng(0))  # type: ignore[arg-type]
 
 
-def test_unsupported_spaces_get_one_clear_line() -> None:
+def test_unsupported_spaces_get_one_clear_line(grid) -> None:
     with pytest.raises(ValueError, match="action space: segments from rollouts need Discrete"):
         collect_trajectories(gym.make("Pendulum-v1"), None, 5, np.random.default_rng(0))
 
@@ -206,16 +208,17 @@ def test_unsupported_spaces_get_one_clear_line() -> None:
     with pytest.raises(ValueError, match="observation space: expected Box or Discrete, got MultiBinary"):
         collect_trajectories(Binary(), None, 5, np.random.default_rng(0))
     with pytest.raises(TypeError, match=r"rng: expected a numpy\.random\.Generator"):
-        collect_trajectories(small_env(), None, 5, 0)  # type: ignore[arg-type]
+        collect_trajectories(grid(), None, 5, 0)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="n_steps: expected an integer >= 1"):
-        collect_trajectories(small_env(), None, 0, np.random.default_rng(0))
+        collect_trajectories(grid(), None, 0, np.random.default_rng(0))
 
 
-def test_tabular_conversion_and_preferences_round_trip(tmp_path: Path) -> None:
-    first, second = collect_pairs(small_env(), None, 50, np.random.default_rng(3))
+def test_tabular_conversion_and_preferences_round_trip(grid, tmp_path: Path) -> None:
+    env = grid()
+    first, second = collect_pairs(env, None, 50, np.random.default_rng(3))
     tab = first.to_segments()
     np.testing.assert_array_equal(tab.states, first.states)
-    np.testing.assert_array_equal(tab.absorbing_mask(SMALL.terminal_mask.ravel()), first.absorbing)
+    np.testing.assert_array_equal(tab.absorbing_mask(env.unwrapped.terminal_mask), first.absorbing)
     labels = np.where(
         first.returns() > second.returns(), 1.0, np.where(first.returns() < second.returns(), 0.0, 0.5)
     )
@@ -272,8 +275,8 @@ def _npz(path: Path, **arrays) -> Path:
     return path
 
 
-def test_hostile_files_are_one_clear_error(tmp_path: Path) -> None:
-    first, _ = collect_pairs(small_env(), None, 4, np.random.default_rng(0))
+def test_hostile_files_are_one_clear_error(grid, tmp_path: Path) -> None:
+    first, _ = collect_pairs(grid(), None, 4, np.random.default_rng(0))
     good = tmp_path / "good.npz"
     first.save(good)
     arrays = dict(np.load(good))
@@ -330,29 +333,27 @@ def test_hostile_files_are_one_clear_error(tmp_path: Path) -> None:
     assert json.loads(str(arrays["metadata"][0]))["pairing"] == "same_start"
 
 
-class CoordinatePolicy:
-    """Reads the cell back from normalised coordinates and acts by a state table."""
+class OneHotPolicy:
+    """Reads the state back from a one-hot observation and acts by a state table."""
 
-    def __init__(self, actions: np.ndarray, shape: tuple[int, int]) -> None:
-        self.actions, self.shape = actions, shape
+    def __init__(self, actions: np.ndarray) -> None:
+        self.actions = actions
 
     def predict(self, observation, state=None, episode_start=None, deterministic=False):
-        obs = np.asarray(observation).reshape(-1, 2)
-        h, w = self.shape
-        s = np.rint(obs[:, 0] * (h - 1)).astype(int) * w + np.rint(obs[:, 1] * (w - 1)).astype(int)
-        return self.actions[s], state
+        obs = np.asarray(observation)
+        return self.actions[np.argmax(obs.reshape(-1, obs.shape[-1]), axis=1)], state
 
 
-def test_projection_evaluates_a_neural_style_policy_exactly() -> None:
-    env = gym.make("delivery_env/Delivery-v0", observation="coordinates")
+def test_projection_evaluates_a_neural_style_policy_exactly(grid) -> None:
+    env = grid(observation="one_hot")
     u = env.unwrapped
     ev = PolicyEvaluator.from_mdp(u)
     best = np.argmax(ev.optimal.q_values, axis=1)
-    policy = CoordinatePolicy(best, (10, 10))
-    table = project_policy(policy, u, 4, n_states=100, batch_size=7)
+    policy = OneHotPolicy(best)
+    table = project_policy(policy, u, 4, n_states=20, batch_size=7)
     np.testing.assert_array_equal(table, np.eye(4)[best])
     assert projected_scaled_return(policy, env, evaluator=ev) == pytest.approx(1.0)
-    worst = CoordinatePolicy(np.argmin(ev.optimal.q_values, axis=1), (10, 10))
+    worst = OneHotPolicy(np.argmin(ev.optimal.q_values, axis=1))
     assert projected_scaled_return(worst, env) < 0
     np.testing.assert_array_equal(project_policy(policy, u.state_observations(), 4), table)
     with pytest.raises(ValueError, match="pass n_states with an env"):

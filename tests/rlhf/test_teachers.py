@@ -9,10 +9,10 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
-import delivery_env  # noqa: F401  (registers the ids)
-from delivery_env import Board
 from rlhf.labelers import PartialReturnLabeler, RegretLabeler
+from rlhf.planning import DEFAULT_GAMMA, value_iteration
 from rlhf.rollouts import RolloutSegments, collect_pairs
 from rlhf.teachers import (
     DQNAdvantageOracle,
@@ -23,11 +23,13 @@ from rlhf.teachers import (
     label_pairs,
     train_dqn_oracle,
 )
+from rlhf.types import as_tabular_mdp
 
 
 @pytest.fixture(scope="module")
-def delivery() -> tuple[gym.Env, RolloutSegments, RolloutSegments]:
-    env = gym.make("delivery_env/Delivery-v0", slip=0.1, observation="coordinates")
+def grid_pairs(mdps) -> tuple[gym.Env, RolloutSegments, RolloutSegments]:
+    """3000 same-start pairs of random rollouts in the conftest's slippery gridworld (one-hot observations)."""
+    env = mdps.make_grid_env(slip=0.1, observation="one_hot")
     first, second = collect_pairs(env, None, 3000, np.random.default_rng(0))
     return env, first, second
 
@@ -41,8 +43,8 @@ def hand_segments(g: np.ndarray) -> RolloutSegments:
     )  # fmt: skip
 
 
-def test_regret_teacher_gives_the_tabular_labelers_labels(delivery) -> None:
-    env, first, second = delivery
+def test_regret_teacher_gives_the_tabular_labelers_labels(grid_pairs) -> None:
+    env, first, second = grid_pairs
     mdp = env.unwrapped.mdp
     oracle = TabularAdvantageOracle.from_mdp(env.unwrapped)
     tab1, tab2 = first.to_segments(), second.to_segments()
@@ -63,8 +65,8 @@ def test_regret_teacher_gives_the_tabular_labelers_labels(delivery) -> None:
     )
 
 
-def test_partial_return_teacher_gives_the_tabular_labelers_labels(delivery) -> None:
-    env, first, second = delivery
+def test_partial_return_teacher_gives_the_tabular_labelers_labels(grid_pairs) -> None:
+    env, first, second = grid_pairs
     ref = PartialReturnLabeler.from_mdp(env.unwrapped.mdp)
     np.testing.assert_array_equal(
         PartialReturnTeacher()(first, second), ref(first.to_segments(), second.to_segments())
@@ -115,8 +117,8 @@ def test_equal_and_skip_thresholds() -> None:
     np.testing.assert_array_equal(prefs.labels, [0.5, 0.0])
 
 
-def test_irrationalities_compose_with_the_regret_model(delivery) -> None:
-    env, first, second = delivery
+def test_irrationalities_compose_with_the_regret_model(grid_pairs) -> None:
+    env, first, second = grid_pairs
     oracle = TabularAdvantageOracle.from_mdp(env.unwrapped)
     teacher = RegretTeacher(oracle=oracle, skip_threshold=-2.0, equal_threshold=1.0, myopic_gamma=0.9)
     labels = teacher(first, second)
@@ -148,13 +150,43 @@ def test_teacher_arguments_are_checked() -> None:
         RegretTeacher(oracle=TabularAdvantageOracle(np.zeros((3, 2))))(cart_first, cart_second)
 
 
-TINY = Board.from_strings(["...G", ".S.."])
+def test_exact_oracle_reads_the_declared_members(mdps) -> None:
+    """Value iteration on the reward matrix where declared (else φ̄ w), the sparse transitions where
+    declared (the dense ones are then never read), or an ``MDPArrays``: one answer."""
+    mdp = mdps.grid_mdp(slip=0.1)
+    expected = value_iteration(mdp.transition_matrix, mdp.reward_matrix, mdp.terminal_mask, DEFAULT_GAMMA)
+    n = mdp.n_states
+
+    class Sparse:
+        transition_sparse = sp.csr_matrix(mdp.transition_matrix.reshape(-1, n))
+        reward_matrix = mdp.reward_matrix
+        terminal_mask = mdp.terminal_mask
+        initial_state_dist = mdp.initial_state_dist
+        reward_weights = mdp.reward_weights
+
+        @property
+        def transition_matrix(self):
+            raise AssertionError("dense transitions read")
+
+        @property
+        def feature_matrix(self):
+            raise AssertionError("dense features read")
+
+    class WeightsOnly:  # no reward_matrix: φ̄ w from the feature tensor and the weights
+        transition_matrix = mdp.transition_matrix
+        feature_matrix = mdp.feature_matrix
+        terminal_mask = mdp.terminal_mask
+        initial_state_dist = mdp.initial_state_dist
+        reward_weights = mdp.reward_weights
+
+    for source in (mdp, Sparse(), WeightsOnly(), as_tabular_mdp(mdp)):
+        oracle = TabularAdvantageOracle.from_mdp(source)  # type: ignore[arg-type]
+        np.testing.assert_allclose(oracle.advantages, expected.advantages, atol=1e-9)
+    assert not TabularAdvantageOracle.from_mdp(mdp).advantages.flags.writeable
 
 
-def test_dqn_oracle_cache_round_trips(tmp_path: Path) -> None:
-    board = tmp_path / "tiny.json"
-    TINY.save(board)
-    kwargs = {"board": str(board), "observation": "coordinates"}
+def test_dqn_oracle_cache_round_trips(mdps, tmp_path: Path) -> None:
+    kwargs = {"observation": "one_hot", "max_episode_steps": 30}
     params = {
         "learning_starts": 50,
         "train_freq": 4,
@@ -163,21 +195,21 @@ def test_dqn_oracle_cache_round_trips(tmp_path: Path) -> None:
     }
     run = tmp_path / "oracle"
     oracle = train_dqn_oracle(
-        "delivery_env/Delivery-v0", run, seed=3, total_timesteps=400, env_kwargs=kwargs,
+        mdps.GRID_ENV_ID, run, seed=3, total_timesteps=400, env_kwargs=kwargs,
         hyperparameters=params, n_eval_episodes=3, device="cpu",
     )  # fmt: skip
     config = json.loads((run / "config.json").read_text())
     assert config["settings"]["total_timesteps"] == 400 and config["settings"]["env_kwargs"] == kwargs
     assert oracle.mean_return == config["mean_return"] and (run / "model.zip").exists()
     assert not list(run.glob(".*.tmp*"))
-    env = gym.make("delivery_env/Delivery-v0", **kwargs)
+    env = gym.make(mdps.GRID_ENV_ID, **kwargs)
     obs = env.unwrapped.state_observations()
     adv = oracle.advantages(obs)
-    assert adv.shape == (8, 4) and np.all(adv <= 0)
+    assert adv.shape == (20, 4) and np.all(adv <= 0)
     np.testing.assert_array_equal(adv.max(axis=1), 0.0)  # max_a A*(s, a) = 0 in every state
     # Same settings: loaded, not retrained (same Q); other settings: refused.
     again = train_dqn_oracle(
-        "delivery_env/Delivery-v0", run, seed=3, total_timesteps=400, env_kwargs=kwargs,
+        mdps.GRID_ENV_ID, run, seed=3, total_timesteps=400, env_kwargs=kwargs,
         hyperparameters=params, n_eval_episodes=3, device="cpu",
     )  # fmt: skip
     np.testing.assert_allclose(again.q_values(obs), oracle.q_values(obs), rtol=1e-6)
@@ -186,7 +218,7 @@ def test_dqn_oracle_cache_round_trips(tmp_path: Path) -> None:
     )
     with pytest.raises(ValueError, match=r"other settings \(differing: \['total_timesteps'\]\)"):
         train_dqn_oracle(
-            "delivery_env/Delivery-v0",
+            mdps.GRID_ENV_ID,
             run,
             seed=3,
             total_timesteps=500,
