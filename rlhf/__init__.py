@@ -23,8 +23,25 @@ from rlhf.planning import (
 )
 from rlhf.policies import GreedyAdvantagePolicy, TabularPolicy
 from rlhf.qlearning import QLearning
+from rlhf.rollouts import (
+    RolloutPreferences,
+    RolloutSegments,
+    collect_pairs,
+    collect_trajectories,
+    fragment,
+    project_policy,
+    projected_scaled_return,
+)
 from rlhf.segments import Segments, sample_pairs
 from rlhf.successor_features import PolicySet, generate_policy_set
+from rlhf.teachers import (
+    DQNAdvantageOracle,
+    PartialReturnTeacher,
+    RegretTeacher,
+    TabularAdvantageOracle,
+    label_pairs,
+    train_dqn_oracle,
+)
 from rlhf.types import TabularMDP, as_tabular_mdp
 from rlhf.wrappers import LearnedRewardWrapper, shift_advantage
 
@@ -35,12 +52,14 @@ except PackageNotFoundError:  # a source checkout that was never installed
 
 __all__ = [
     "AdvantageLearner",
+    "DQNAdvantageOracle",
     "ExactRegretLearner",
     "GreedyAdvantagePolicy",
     "LearnedRewardWrapper",
     "NonTerminatingPolicyError",
     "PartialReturnLabeler",
     "PartialReturnLearner",
+    "PartialReturnTeacher",
     "PolicyEvaluationCallback",
     "PolicyEvaluator",
     "PolicySet",
@@ -48,19 +67,30 @@ __all__ = [
     "QLearning",
     "RegretLabeler",
     "RegretLearner",
+    "RegretTeacher",
+    "RolloutPreferences",
+    "RolloutSegments",
     "Segments",
+    "TabularAdvantageOracle",
     "TabularMDP",
     "TabularPolicy",
     "TrueRewardCallback",
     "__version__",
     "area_above_curve",
     "as_tabular_mdp",
+    "collect_pairs",
+    "collect_trajectories",
+    "fragment",
     "generate_policy_set",
     "greedy_policy",
+    "label_pairs",
     "make_synthetic_dataset",
     "policy_evaluation",
+    "project_policy",
+    "projected_scaled_return",
     "sample_pairs",
     "scaled_return",
     "shift_advantage",
+    "train_dqn_oracle",
     "value_iteration",
 ]
