@@ -25,15 +25,17 @@ from elicitation import CHOICES, ServerThread
 N_PARTICIPANTS = 50
 N_ANSWERS = 40
 TIMEOUT_S = 20.0
+SOCKET_TIMEOUT_S = 120.0
+"""Bound on one socket wait in the body-limit test: only a hang fails it, not a slow, loaded machine."""
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _post(url: str, body: dict) -> tuple[int, dict]:
+def _post(url: str, body: dict, timeout: float = TIMEOUT_S) -> tuple[int, dict]:
     req = urllib.request.Request(
         url, data=json.dumps(body).encode(), headers={"Content-Type": "application/json"}, method="POST"
     )
     try:
-        with urllib.request.urlopen(req, timeout=TIMEOUT_S) as r:
+        with urllib.request.urlopen(req, timeout=timeout) as r:
             return r.status, json.loads(r.read())
     except urllib.error.HTTPError as e:
         raw = e.read()
@@ -41,6 +43,24 @@ def _post(url: str, body: dict) -> tuple[int, dict]:
             return e.code, json.loads(raw)
         except ValueError:  # waitress's own refusals (413 before the body is read) are plain text
             return e.code, {"error": raw.decode(errors="replace")}
+
+
+def _status_code(sock: socket.socket) -> bytes:
+    """The status code of the response on ``sock``, read up to the end of its status line however the
+    bytes arrive (one ``recv`` may return part of a line on a loaded machine)."""
+    data = b""
+    while b"\r\n" not in data:
+        try:
+            more = sock.recv(4096)
+        except ConnectionResetError:  # the server closed after answering; what arrived is kept
+            more = b""
+        if not more:
+            break
+        data += more
+    line = data.split(b"\r\n", 1)[0]
+    parts = line.split(b" ", 2)
+    assert b"\r\n" in data and len(parts) >= 2 and parts[0] == b"HTTP/1.1", f"no status line: {data[:200]!r}"
+    return parts[1]
 
 
 def test_fifty_concurrent_participants_lose_and_duplicate_nothing(make_app, db_path):
@@ -127,19 +147,19 @@ def test_the_real_server_refuses_oversized_and_chunked_bodies(make_app, db_path)
     app = make_app(comprehension_check=False, max_content_length=4096)
 
     with ServerThread(app) as server:
-        status, p = _post(f"{server.url}/api/participants", {})
+        status, p = _post(f"{server.url}/api/participants", {}, timeout=SOCKET_TIMEOUT_S)
         assert status == 201
         # Only the headers are sent: the 413 comes before any of the announced 100 kB is read.
-        with socket.create_connection(("127.0.0.1", server.port), timeout=TIMEOUT_S) as sock:
+        with socket.create_connection(("127.0.0.1", server.port), timeout=SOCKET_TIMEOUT_S) as sock:
             sock.sendall(
                 b"POST /api/answers HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
                 b"Content-Length: 100000\r\n\r\n"
             )
-            assert sock.recv(4096).startswith(b"HTTP/1.1 413 ")
+            assert _status_code(sock) == b"413"
         # Chunked (no Content-Length): one 6 kB chunk, sent whole before the server answers (so the
         # client is not cut off mid-send), is refused; 2 kB of spaces reach the app and are not JSON.
         for size, want in ((6000, b"413"), (2000, b"400")):
-            with socket.create_connection(("127.0.0.1", server.port), timeout=TIMEOUT_S) as sock:
+            with socket.create_connection(("127.0.0.1", server.port), timeout=SOCKET_TIMEOUT_S) as sock:
                 sock.sendall(
                     b"POST /api/answers HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
                     b"Transfer-Encoding: chunked\r\n\r\n"
@@ -147,9 +167,9 @@ def test_the_real_server_refuses_oversized_and_chunked_bodies(make_app, db_path)
                     + b" " * size
                     + b"\r\n0\r\n\r\n"
                 )
-                assert sock.recv(4096).split(b" ", 2)[1] == want
+                assert _status_code(sock) == want
         ok = json.dumps({"participant": p["participant"], "pair": p["pairs"][0], "choice": "same"}).encode()
-        conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=TIMEOUT_S)
+        conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=SOCKET_TIMEOUT_S)
         try:
             conn.request(
                 "POST",
