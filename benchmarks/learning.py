@@ -347,9 +347,9 @@ def bench_mdp100(sizes: list[int], which: set[str]) -> list[Row]:
 
 def bench_delivery_human(long: bool) -> list[Row]:
     try:
-        from rlhf.human import load_human_condition
+        from delivery_env.human import load_human_condition
     except ImportError:
-        print("skip delivery-human: rlhf.human.load_human_condition not available")
+        print("skip delivery-human: delivery_env.human.load_human_condition not available")
         return []
     folder = DATA / "human"
     if not folder.exists():
@@ -358,7 +358,7 @@ def bench_delivery_human(long: bool) -> list[Row]:
     mdp = compile_board(delivery_task())
     ev = PolicyEvaluator.from_mdp(mdp)
     t = time.perf_counter()
-    ds = load_human_condition(folder, "Privileged-Control", mdp, mdp.shape)
+    ds = load_human_condition(folder, "Privileged-Control", mdp)
     data_s = time.perf_counter() - t
     t = time.perf_counter()
     pset = generate_policy_set(

@@ -1,26 +1,21 @@
-"""Figures from arrays: learning curves and board heatmaps (matplotlib, ``Agg`` backend, no display).
+"""Figures from arrays: learning curves, legends that hide no data, atomic saves (matplotlib, ``Agg``).
 
-Nothing here knows about a particular environment: curves are ``(steps, scaled_returns)`` arrays and
-board panels are ``(S,)`` or ``(S, A)`` arrays plus the grid ``shape`` (``state = row * width + col``),
-optionally with a per-cell text label (e.g. the board's tile characters) and a policy drawn as arrows.
+Nothing here knows about a particular environment: curves are ``(steps, scaled_returns)`` arrays.
+Board heatmaps are the domain's (``delivery_env.heatmaps``).
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from rlhf.io import atomic_open
 
-__all__ = ["BoardPanel", "plot_board_heatmaps", "plot_learning_curves", "pyplot", "save_figure"]
-
-#: ``(d_row, d_col)`` of actions 0..3 (up, down, left, right), the grid convention of SPEC §6.
-GRID_ACTION_DELTAS: NDArray[np.int64] = np.array([(-1, 0), (1, 0), (0, -1), (0, 1)])
+__all__ = ["legend_outside", "plot_learning_curves", "pyplot", "save_figure"]
 
 
 def pyplot() -> Any:
@@ -31,6 +26,13 @@ def pyplot() -> Any:
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def legend_outside(ax: Any, *, fontsize: float = 7) -> Any:
+    """A legend of ``ax``'s labelled artists to the right of the axes, where it can hide no data point
+    (scaled-return curves crowd the top and bottom of the axes, where an inside legend sits). Give it
+    the rightmost axes of a row of panels."""
+    return ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=fontsize, borderaxespad=0.0)
 
 
 def save_figure(fig: Any, path: str | os.PathLike[str], *, dpi: int = 120, close: bool = True) -> Path:
@@ -247,196 +249,3 @@ def _draw_final_values(ax: Any, rows: list[_Row], clip: tuple[float, float]) -> 
     ax.set_title("final value of each method", fontsize=10)
     ax.yaxis.tick_right()
     ax.grid(True, axis="x", alpha=0.3)
-
-
-@dataclass(frozen=True)
-class BoardPanel:
-    """One heatmap on the board.
-
-    Attributes:
-        title: panel title.
-        values: ``(S,)`` one value per cell (NaN cells are blank), or ``(S, A)`` reduced by ``max``
-            over actions.
-        policy: optional ``(S, A)`` action probabilities drawn as arrows (length ∝ probability).
-        cmap: matplotlib colormap name.
-        center: if True, a diverging colour scale centred at 0.
-    """
-
-    title: str
-    values: NDArray[np.float64]
-    policy: NDArray[np.float64] | None = None
-    cmap: str = "viridis"
-    center: bool = False
-
-
-def plot_board_heatmaps(
-    panels: Sequence[BoardPanel],
-    shape: tuple[int, int],
-    path: str | os.PathLike[str],
-    *,
-    cell_labels: Sequence[str] | NDArray[Any] | None = None,
-    mask: NDArray[np.bool_] | None = None,
-    no_arrows: NDArray[np.bool_] | None = None,
-    annotate: bool = True,
-    action_deltas: NDArray[np.int64] = GRID_ACTION_DELTAS,
-    ncols: int = 3,
-    title: str | None = None,
-) -> Path:
-    """Heatmaps of per-cell quantities on the grid, with optional policy arrows and cell labels.
-
-    Args:
-        panels: the panels (see :class:`BoardPanel`).
-        shape: grid ``(height, width)``; ``S = height · width``.
-        path: output image, written atomically.
-        cell_labels: ``(H,)`` strings of ``W`` characters (e.g. a board's tile characters) or an
-            ``(H, W)`` array of strings, printed in the corner of each cell.
-        mask: ``(S,)`` cells shown blank in every panel (e.g. houses).
-        no_arrows: ``(S,)`` cells where policies are not drawn (e.g. terminal states).
-        annotate: print each cell's value.
-        action_deltas: ``(A, 2)`` ``(d_row, d_col)`` of each action, for the arrows.
-        ncols: panels per row.
-        title: figure title.
-
-    Returns:
-        The path written.
-
-    Raises:
-        ValueError: if a panel's array does not have ``S`` rows.
-    """
-    plt = pyplot()
-    h, w = shape
-    s_count = h * w
-    labels = _cell_label_grid(cell_labels, h, w)
-    n = len(panels)
-    ncols = max(1, min(ncols, n))
-    nrows = int(np.ceil(n / ncols))
-    fig, axes = plt.subplots(nrows, ncols, figsize=(5.4 * ncols, 5.0 * nrows), squeeze=False)
-    try:
-        for ax, panel in zip(axes.ravel(), panels):
-            vals = _panel_values(panel, s_count, mask)
-            grid = vals.reshape(h, w)
-            finite = grid[np.isfinite(grid)]
-            vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
-            if panel.center:
-                bound = max(abs(vmin), abs(vmax), 1e-12)
-                vmin, vmax = -bound, bound
-            image = ax.imshow(grid, cmap=panel.cmap, vmin=vmin, vmax=vmax, origin="upper")
-            fig.colorbar(image, ax=ax, fraction=0.046, pad=0.03)
-            if annotate and h * w <= 400:
-                _draw_values(ax, grid)
-            if labels is not None:
-                _draw_labels(ax, labels)
-            if panel.policy is not None:
-                keep = np.isfinite(vals)
-                if no_arrows is not None:
-                    keep &= ~np.asarray(no_arrows, dtype=bool)
-                _draw_policy(ax, panel, keep, w, action_deltas)
-            ax.set_title(panel.title, fontsize=9)
-            ax.set_xticks(range(w))
-            ax.set_yticks(range(h))
-            ax.tick_params(labelsize=6)
-        for ax in axes.ravel()[n:]:
-            ax.axis("off")
-        if title:
-            fig.suptitle(title)
-        out = save_figure(fig, path, close=False)
-    finally:
-        plt.close(fig)
-    return out
-
-
-def _cell_label_grid(cell_labels: Sequence[str] | NDArray[Any] | None, h: int, w: int) -> NDArray[Any] | None:
-    if cell_labels is None:
-        return None
-    labels = (
-        np.array([list(row) for row in cell_labels])
-        if not isinstance(cell_labels, np.ndarray)
-        else cell_labels
-    )
-    if labels.shape != (h, w):
-        raise ValueError(f"cell_labels: expected {h} rows of {w} characters, got shape {labels.shape}")
-    return labels
-
-
-def _panel_values(panel: BoardPanel, s_count: int, mask: NDArray[np.bool_] | None) -> NDArray[np.float64]:
-    """``(S,)`` the panel's values (max over actions for an ``(S, A)`` array), NaN on ``mask``."""
-    vals = np.asarray(panel.values, dtype=np.float64)
-    if vals.ndim == 2:
-        vals = vals.max(axis=1)
-    if vals.shape != (s_count,):
-        raise ValueError(f"panel {panel.title!r}: expected {s_count} cells, got shape {vals.shape}")
-    vals = vals.copy()
-    if mask is not None:
-        vals[np.asarray(mask, dtype=bool)] = np.nan
-    return vals
-
-
-def _draw_values(ax: Any, grid: NDArray[np.float64]) -> None:
-    h, w = grid.shape
-    for r in range(h):
-        for c in range(w):
-            v = grid[r, c]
-            if np.isfinite(v):
-                ax.text(
-                    c,
-                    r + 0.3,
-                    f"{v:.3g}",
-                    ha="center",
-                    va="center",
-                    fontsize=5.5,
-                    color="white",
-                    path_effects=_outline(),
-                )
-
-
-def _draw_labels(ax: Any, labels: NDArray[Any]) -> None:
-    h, w = labels.shape
-    for r in range(h):
-        for c in range(w):
-            if labels[r, c].strip() not in ("", "."):
-                ax.text(
-                    c - 0.42,
-                    r - 0.3,
-                    labels[r, c],
-                    ha="left",
-                    va="center",
-                    fontsize=7,
-                    color="white",
-                    path_effects=_outline(),
-                )
-
-
-def _draw_policy(
-    ax: Any, panel: BoardPanel, keep: NDArray[np.bool_], w: int, action_deltas: NDArray[np.int64]
-) -> None:
-    """Arrows of length ∝ probability for the panel's policy on the ``keep`` cells."""
-    assert panel.policy is not None
-    s_count = keep.shape[0]
-    pi = np.asarray(panel.policy, dtype=np.float64)
-    if pi.shape != (s_count, action_deltas.shape[0]):
-        raise ValueError(
-            f"panel {panel.title!r}: policy shape {pi.shape}, expected ({s_count}, {action_deltas.shape[0]})"
-        )
-    ys, xs = np.divmod(np.arange(s_count), w)
-    for a, (dr, dc) in enumerate(action_deltas):
-        p = pi[:, a] * keep
-        sel = p > 0
-        ax.quiver(
-            xs[sel],
-            ys[sel],
-            dc * p[sel] * 0.38,
-            dr * p[sel] * 0.38,
-            angles="xy",
-            scale_units="xy",
-            scale=1,
-            color="white",
-            width=0.006,
-            edgecolor="black",
-            linewidth=0.3,
-        )
-
-
-def _outline() -> list[Any]:
-    import matplotlib.patheffects as pe
-
-    return [pe.withStroke(linewidth=1.2, foreground="black")]

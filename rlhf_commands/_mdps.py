@@ -97,11 +97,11 @@ class DeliveryDomain:
 
     def human_dataset(self, folder: str, condition: str) -> PreferenceDataset:
         """All pairs of one condition of the published human format in ``folder``."""
-        from rlhf.human import load_human_condition
+        from delivery_env.human import load_human_condition
 
         mdp = build_mdp(self, delivery_spec())
         assert isinstance(mdp, DeliveryMDP)
-        return load_human_condition(folder, condition, mdp, mdp.shape)
+        return load_human_condition(folder, condition, mdp)
 
 
 DELIVERY = DeliveryDomain()

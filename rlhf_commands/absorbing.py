@@ -28,7 +28,7 @@ import numpy as np
 
 from rlhf.experiments.absorbing import ABSORBING_ARMS, ABSORBING_USES, group_arms, summarize_absorbing
 from rlhf.experiments.advantage_cells import advantage_compute_seconds
-from rlhf.plotting import pyplot, save_figure
+from rlhf.plotting import legend_outside, pyplot, save_figure
 from rlhf_commands._advantage import (
     ADVANTAGE_CELL,
     USE_LABELS,
@@ -91,7 +91,7 @@ def _plots(
             if j == 0:
                 ax.set_ylabel("states (all MDPs)", fontsize=8)
             ax.tick_params(labelsize=7)
-    axes[0][0].legend(fontsize=7)
+    legend_outside(axes[0][-1])
     fig.suptitle("Fig. 8: max_a Â*(s, a) per state, with vs without absorbing-state transitions", fontsize=10)
     save_figure(fig, out / "fig8_max_advantage.png")
     # Fig. 9: fraction near-optimal and clipped mean scaled return vs dataset size.
@@ -123,7 +123,7 @@ def _plots(
             ax.set_xlabel("preference pairs")
             ax.set_title(f"{kind}: {title}", fontsize=9)
             ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7)
+    legend_outside(axes[0][-1])
     fig.suptitle(
         "Fig. 9: greedy Â* and greedy Q*_{r=Â*} with vs without absorbing-state transitions", fontsize=10
     )

@@ -28,7 +28,7 @@ from typing import Any
 from rlhf.experiments.advantage import ADVANTAGE_USES
 from rlhf.experiments.advantage_cells import advantage_compute_seconds
 from rlhf.experiments.advantage_vs_reward import summarize_advantage_vs_reward
-from rlhf.plotting import pyplot, save_figure
+from rlhf.plotting import legend_outside, pyplot, save_figure
 from rlhf_commands._advantage import (
     ADVANTAGE_CELL,
     USE_LABELS,
@@ -91,7 +91,7 @@ def _plot(out: Path, summary: dict[str, Any]) -> None:
             ax.set_xlabel("preference pairs")
             ax.set_title(f"{kind}: {title}", fontsize=9)
             ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7)
+    legend_outside(axes[0][-1])
     fig.suptitle("§7.3: greedy Â* vs Â* used as a reward vs shifted Â* used as a reward", fontsize=10)
     save_figure(fig, out / "advantage_vs_reward.png")
 

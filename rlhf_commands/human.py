@@ -36,7 +36,7 @@ from rlhf.experiments.human_partitions import (
 from rlhf.experiments.runner import run_folder
 from rlhf.experiments.stats import NEAR_OPTIMAL_THRESHOLD
 from rlhf.io import write_json
-from rlhf.plotting import pyplot, save_figure
+from rlhf.plotting import legend_outside, pyplot, save_figure
 from rlhf_commands._flags import (
     RunFlags,
     code_version,
@@ -192,7 +192,7 @@ def plot_conditions(summary: dict[str, Any], conditions: list[str], path: Path, 
                 ax.set_xlabel("pairs per partition")
             if j == 0:
                 ax.set_ylabel(ylabel)
-    axes[0][0].legend(loc="lower right")
+    legend_outside(axes[0][-1], fontsize=9)
     fig.suptitle(title)
     save_figure(fig, path, dpi=110)
 

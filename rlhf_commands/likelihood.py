@@ -19,10 +19,11 @@ from typing import Any
 import numpy as np
 
 from delivery_env import Board, compile_board, delivery_task
+from delivery_env.human import load_human_condition
 from delivery_env.mdp import DeliveryMDP
 from rlhf.datasets import PreferenceDataset
 from rlhf.experiments.runner import check_run_folder, run_folder
-from rlhf.human import find_human_conditions, load_human_condition, pairs_path, unpaired_human_files
+from rlhf.human import find_human_conditions, pairs_path, unpaired_human_files
 from rlhf.io import read_json, write_json
 from rlhf.labelers import SegmentStatistics
 from rlhf.likelihood import likelihood_analysis
@@ -95,7 +96,7 @@ def load_conditions(folder: Path, mdp: DeliveryMDP) -> dict[str, tuple[Preferenc
         raise ValueError(f"{orphans[0]}: has no matching segment_pairs/Y partner file")
     out: dict[str, tuple[PreferenceDataset, str]] = {}
     for cond in find_human_conditions(folder):
-        out[cond] = (load_human_condition(folder, cond, mdp, mdp.shape), str(pairs_path(folder, cond)))
+        out[cond] = (load_human_condition(folder, cond, mdp), str(pairs_path(folder, cond)))
     for path in sorted(folder.glob("*.npz")):
         ds = PreferenceDataset.load(path)
         cond = ds.metadata.get("condition", path.stem)

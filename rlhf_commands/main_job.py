@@ -64,6 +64,7 @@ from stable_baselines3.common.logger import configure
 
 import delivery_env  # noqa: F401  (registers the env ids)
 from delivery_env import delivery_task
+from delivery_env.heatmaps import BoardPanel, plot_board_heatmaps
 from delivery_env.mdp import DeliveryMDP
 from rlhf.aggregate import BAND_DESCRIPTION, aggregate_methods, seed_band
 from rlhf.callbacks import PolicyEvaluationCallback, area_above_curve
@@ -72,7 +73,7 @@ from rlhf.experiments.runner import PhaseCache, RunInterrupted, run_folder
 from rlhf.io import read_json, write_json, write_npz
 from rlhf.labelers import make_synthetic_dataset
 from rlhf.learners import AdvantageLearner, ExactRegretLearner, PartialReturnLearner, RegretLearner
-from rlhf.plotting import BoardPanel, plot_board_heatmaps, plot_learning_curves
+from rlhf.plotting import plot_learning_curves
 from rlhf.policies import GreedyAdvantagePolicy, policy_from_reward
 from rlhf.qlearning import QLearning
 from rlhf.sb3_agents import train_sb3

@@ -43,7 +43,7 @@ from rlhf.experiments.shaping import (
     shaping_compute_seconds,
     summarize_shaping,
 )
-from rlhf.plotting import pyplot, save_figure
+from rlhf.plotting import legend_outside, pyplot, save_figure
 from rlhf_commands._advantage import DEFAULT_N_MDPS, run_and_report
 from rlhf_commands._flags import (
     MdpFlags,
@@ -186,7 +186,7 @@ def _plots(
     ax.set_ylabel("scaled return (true r), clipped to [−1, 1]")
     ax.set_title("Fig. 10: Q-learning, mean over MDPs (shaded: quartiles)", fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
+    legend_outside(ax, fontsize=8)
     save_figure(fig, out / "fig10_curves.png")
     fig, ax = plt.subplots(figsize=(6, 3.6))
     data = [[row[f"aac_{r}"] for row in summary["per_mdp"]] for r in rewards]

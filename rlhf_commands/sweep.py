@@ -25,7 +25,7 @@ from rlhf.experiments.runner import run_folder
 from rlhf.experiments.stats import NEAR_OPTIMAL_THRESHOLD
 from rlhf.experiments.sweep import SweepSettings, finished_mdps, run_sweep_cell, summarize_sweep, sweep_cells
 from rlhf.io import write_json
-from rlhf.plotting import pyplot, save_figure
+from rlhf.plotting import legend_outside, pyplot, save_figure
 from rlhf_commands._flags import (
     MdpFlags,
     RunFlags,
@@ -169,7 +169,7 @@ def plot_fig7(summary: dict[str, Any], path: Path, title: str) -> None:
                 ax.set_xlabel("number of preference pairs")
             if j == 0:
                 ax.set_ylabel(ylabel)
-    axes[0][0].legend(loc="lower right")
+    legend_outside(axes[0][-1], fontsize=9)
     fig.suptitle(title)
     save_figure(fig, path, dpi=110)
 

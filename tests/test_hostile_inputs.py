@@ -2,7 +2,7 @@
 
 Each case builds one file (or one human-format pair of files) in the test. Two ways in are checked:
 
-* the library: :meth:`PreferenceDataset.load` (``.npz``) or :func:`rlhf.human.load_human_condition`
+* the library: :meth:`PreferenceDataset.load` (``.npz``) or :func:`delivery_env.human.load_human_condition`
   (human format) raises ``ValueError`` naming the file — or, for the cases marked ``load_ok``, the file
   is a valid dataset that only the board can refuse (a state id out of range, an impossible move);
 * the command: ``train.py likelihood --data FOLDER`` prints exactly one ``error:`` line naming the file,
@@ -31,8 +31,10 @@ import pytest
 
 import train
 from delivery_env import compile_board, delivery_task
+from delivery_env.human import load_human_condition
+from delivery_env.mdp import ACTION_DELTAS as MOVES
 from rlhf.datasets import FORMAT_VERSION, PreferenceDataset
-from rlhf.human import MOVES, labels_path, load_human_condition, pairs_path
+from rlhf.human import labels_path, pairs_path
 from rlhf.labelers import make_synthetic_dataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -790,7 +792,7 @@ def test_the_table_is_big_and_the_base_files_are_valid(tmp_path: Path) -> None:
     np.testing.assert_array_equal(loaded.first.states, BASE.first.states)
     np.testing.assert_array_equal(loaded.labels, BASE.labels)
     human = write_case(Case("valid human", H_(), ""), tmp_path / "human")
-    ds = load_human_condition(human, CONDITION, MDP, MDP.shape)
+    ds = load_human_condition(human, CONDITION, MDP)
     np.testing.assert_array_equal(ds.first.states, BASE.first.states)
     np.testing.assert_array_equal(ds.labels, BASE.labels)
 
@@ -799,10 +801,10 @@ def test_the_table_is_big_and_the_base_files_are_valid(tmp_path: Path) -> None:
 def test_library_refuses(case: Case, tmp_path: Path) -> None:
     folder = write_case(case, tmp_path / "data")
     if case.human:
-        from rlhf.human import load_human_data
+        from delivery_env.human import load_human_data
 
         with pytest.raises(ValueError, match=case.message) as info:
-            load_human_data(folder, MDP, MDP.shape)
+            load_human_data(folder, MDP)
         assert CONDITION in str(info.value)
         return
     path = folder / "x.npz"

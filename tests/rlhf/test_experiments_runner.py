@@ -323,9 +323,7 @@ def test_ray_backend_gives_the_process_backends_results(tmp_path):
         cells, sweep.SWEEP_CELL, tmp_path / "p", backend="process", n_workers=2, progress=False
     )
     run_cells(cells[:1], sweep.SWEEP_CELL, tmp_path / "r", backend="serial", progress=False)
-    by_ray = run_cells(
-        cells, sweep.SWEEP_CELL, tmp_path / "r", backend="ray", n_workers=2, progress=False
-    )
+    by_ray = run_cells(cells, sweep.SWEEP_CELL, tmp_path / "r", backend="ray", n_workers=2, progress=False)
 
     def science(r):
         return {k: v for k, v in r.items() if not k.endswith("_seconds")}

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rlhf.plotting import BoardPanel, plot_board_heatmaps, plot_learning_curves, pyplot
+from rlhf.plotting import legend_outside, plot_learning_curves, pyplot
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -33,33 +33,24 @@ def test_learning_curves_refuse_mismatched_shapes(tmp_path: Path) -> None:
     assert not list(tmp_path.iterdir()) and _no_open_figures()
 
 
-def test_board_heatmaps_png(tmp_path: Path) -> None:
-    policy = np.zeros((6, 4))
-    policy[:, 3] = 1.0
-    out = plot_board_heatmaps(
-        [
-            BoardPanel("values", np.arange(6.0), policy=policy),
-            BoardPanel("table", np.arange(24.0).reshape(6, 4), cmap="RdBu", center=True),
-        ],
-        (2, 3),
-        tmp_path / "h.png",
-        cell_labels=["G.S", "~CH"],
-        mask=np.array([0, 0, 0, 0, 0, 1], dtype=bool),
-        no_arrows=np.array([1, 0, 0, 0, 0, 0], dtype=bool),
-        title="t",
-    )
-    assert out.read_bytes()[:8] == PNG and _no_open_figures()
-
-
-@pytest.mark.parametrize(
-    "panels, kwargs, match",
-    [
-        ([BoardPanel("ok", np.zeros(6)), BoardPanel("short", np.zeros(5))], {}, "'short'"),
-        ([BoardPanel("pi", np.zeros(6), policy=np.zeros((6, 3)))], {}, "policy shape"),
-        ([BoardPanel("ok", np.zeros(6))], {"cell_labels": ["abc"]}, "cell_labels"),
-    ],
-)
-def test_board_heatmaps_refuse_bad_shapes(tmp_path: Path, panels, kwargs, match) -> None:
-    with pytest.raises(ValueError, match=match):
-        plot_board_heatmaps(panels, (2, 3), tmp_path / "h.png", **kwargs)
-    assert not list(tmp_path.iterdir()) and _no_open_figures()
+def test_legend_outside_hides_no_data_point() -> None:
+    """Lines that crowd the top and bottom of the axes (as scaled returns do): the legend lies wholly
+    outside every axes of a two-column figure, so it can cover no data point."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.4), squeeze=False)
+    try:
+        x = np.geomspace(300, 30000, 5)
+        for ax in axes[0]:
+            for k, y in enumerate((np.ones(5), np.linspace(-1, 1, 5), -np.ones(5), np.zeros(5))):
+                ax.plot(x, y, marker="o", label=f"a fairly long label for curve number {k}")
+            ax.set_xscale("log")
+        legend = legend_outside(axes[0][-1])
+        fig.tight_layout()
+        fig.canvas.draw()
+        box = legend.get_window_extent()
+        for ax in axes.ravel():
+            assert not box.overlaps(ax.get_window_extent()), "the legend overlaps an axes"
+        assert box.x0 >= axes[0][-1].get_window_extent().x1
+        assert box.x1 <= fig.bbox.x1 + 1.0  # and it is inside the figure (tight_layout made room)
+    finally:
+        plt.close(fig)
