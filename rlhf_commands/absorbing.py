@@ -28,6 +28,7 @@ import numpy as np
 
 from rlhf.experiments.absorbing import ABSORBING_ARMS, ABSORBING_USES, group_arms, summarize_absorbing
 from rlhf.experiments.advantage_cells import advantage_compute_seconds
+from rlhf.experiments.stats import NEAR_OPTIMAL_THRESHOLD
 from rlhf.plotting import legend_outside, pyplot, save_figure
 from rlhf_commands._advantage import (
     ADVANTAGE_CELL,
@@ -102,7 +103,7 @@ def _plots(
     for i, kind in enumerate(labels_kinds):
         for j, (stat, title) in enumerate(
             (
-                ("fraction_near_optimal", "fraction near-optimal (> 0.9)"),
+                ("fraction_near_optimal", f"fraction near-optimal (> {NEAR_OPTIMAL_THRESHOLD:g})"),
                 ("clipped_mean", "mean scaled return, clipped to [−1, 1]"),
             )
         ):

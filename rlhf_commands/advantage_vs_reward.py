@@ -28,6 +28,7 @@ from typing import Any
 from rlhf.experiments.advantage import ADVANTAGE_USES
 from rlhf.experiments.advantage_cells import advantage_compute_seconds
 from rlhf.experiments.advantage_vs_reward import summarize_advantage_vs_reward
+from rlhf.experiments.stats import NEAR_OPTIMAL_THRESHOLD
 from rlhf.plotting import legend_outside, pyplot, save_figure
 from rlhf_commands._advantage import (
     ADVANTAGE_CELL,
@@ -72,7 +73,7 @@ def _plot(out: Path, summary: dict[str, Any]) -> None:
         sizes = [g["size"] for g in rows]
         for j, (stat, title) in enumerate(
             (
-                ("fraction_near_optimal", "fraction near-optimal (> 0.9)"),
+                ("fraction_near_optimal", f"fraction near-optimal (> {NEAR_OPTIMAL_THRESHOLD:g})"),
                 ("clipped_mean", "mean scaled return, clipped to [−1, 1]"),
             )
         ):
