@@ -1,8 +1,15 @@
-"""Experiment infrastructure: resumable, parallel sweeps over JSON-able cells, and their statistics.
+"""The experiments: resumable, parallel sweeps over JSON-able cells, their science and statistics.
 
-* :func:`run_cells` runs a top-level function over a list of cells (serially, in a local process
-  pool, or as Ray tasks), storing every finished cell atomically so a rerun after a kill continues
-  where it stopped;
+* :func:`run_cells` (:mod:`~rlhf.experiments.runner`) runs a top-level function over a list of cells
+  (serially, in a local process pool, or as Ray tasks), storing every finished cell atomically so a
+  rerun after a kill continues where it stopped; run folders, locks and interruptions are in
+  :mod:`~rlhf.experiments.run_folders`, keys and records in :mod:`~rlhf.experiments.cells`;
+* the science of each experiment is a module of functions of a *domain*
+  (:mod:`~rlhf.experiments.domain`: a JSON-able spec → MDP / env), cells and frozen settings, returning
+  records: :mod:`~rlhf.experiments.sweep` (Fig. 7), :mod:`~rlhf.experiments.human_partitions`
+  (Figs. 6, 12), :mod:`~rlhf.experiments.absorbing` (Figs. 8–9),
+  :mod:`~rlhf.experiments.advantage_vs_reward` (§7.3), :mod:`~rlhf.experiments.shaping` (Fig. 10),
+  sharing :mod:`~rlhf.experiments.reward_learning` and :mod:`~rlhf.experiments.advantage_cells`;
 * :mod:`rlhf.experiments.stats` holds the paired Wilcoxon test, the near-optimal fraction and the
   clipped mean used to summarise scaled returns (SPEC §5).
 """
