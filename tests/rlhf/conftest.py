@@ -1,7 +1,7 @@
 """Small hand-made MDPs (plain arrays) and a Gymnasium env over them, shared by the ``rlhf`` tests.
 
 ``rlhf`` never imports a concrete domain, and neither do its tests (the delivery-grid importer and
-board heatmaps are tested in ``tests/delivery_env/``). Every builder is a pure
+board heatmaps are tested with the delivery package's own tests). Every builder is a pure
 function of its seed. Use them through the ``mdps`` fixture: ``mdps.random_mdp(3)``.
 """
 

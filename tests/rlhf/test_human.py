@@ -1,6 +1,6 @@
 """The domain-free part of the published human-format importer (rlhf.human): file names, label
 direction, shape checks, the decoder contract and pair-wise error messages. The delivery-grid decoder
-is tested in tests/delivery_env/test_human_data.py."""
+is tested with the delivery package's tests (test_human_data.py)."""
 
 from __future__ import annotations
 
