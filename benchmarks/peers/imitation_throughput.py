@@ -1,0 +1,177 @@
+#!/usr/bin/env python
+"""Throughput of imitation's reward trainer (``BasicRewardTrainer``), in pair-epochs per second.
+
+Runs in imitation's venv (``benchmarks/peers/setup_imitation_venv.sh``), never the project's::
+
+    /work/venv-imitation/bin/python benchmarks/peers/imitation_throughput.py --threads 2
+    /work/venv-imitation/bin/python benchmarks/peers/imitation_throughput.py --lengths 3 50 --pairs 2000
+
+What is timed: ``BasicRewardTrainer.train(dataset, epoch_multiplier=E)`` (one call, ``epochs=1``,
+imitation's defaults otherwise: batch 32, AdamW lr 1e-3, ``CrossEntropyRewardLoss`` over
+``PreferenceModel``) on a ``PreferenceDataset`` of ``--pairs`` fragment pairs of length L cut from
+random-policy CartPole-v1 episodes (Gymnasium 0.29 here), labelled by imitation's
+``SyntheticGatherer`` (noiseless). Two reward nets: imitation's default ``BasicRewardNet``
+(state + action, ``hid_sizes=(32, 32)``) and the same with ``hid_sizes=(64, 64)`` (the "2×64 MLP"
+of the project's throughput target), each at every ``--threads`` value (``torch.set_num_threads``).
+pair-epochs/s = pairs × E / seconds. Each (net, threads) configuration is warmed up once (untimed:
+torch's lazy imports and first-call costs), then all are timed in alternating order for ``--rounds``
+rounds; the median per configuration is printed, with the load average before and after and the
+process' peak resident memory (``ru_maxrss``, whole process, so it includes torch itself; the
+resident size before the timed rounds is printed beside it). On a machine whose load exceeds its
+cores, 2 torch threads can be much slower than 1 (OpenMP threads wait for each other); both are shown.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("TQDM_DISABLE", "1")  # the trainer's progress bar would dominate the log
+
+import gymnasium as gym
+import numpy as np
+import torch
+from imitation.algorithms import preference_comparisons as pc
+from imitation.data import types
+from imitation.rewards.reward_nets import BasicRewardNet
+from imitation.util import logger as imit_logger
+
+
+def random_episodes(env_id: str, n_steps: int, seed: int) -> list[types.TrajectoryWithRew]:
+    """Random-policy episodes of ``env_id`` with at least ``n_steps`` transitions in all."""
+    env = gym.make(env_id)
+    env.action_space.seed(seed)
+    trajs, total, ep = [], 0, 0
+    while total < n_steps:
+        obs, _ = env.reset(seed=seed + ep)
+        ep += 1
+        o, a, r = [obs], [], []
+        done = term = False
+        while not done:
+            act = env.action_space.sample()
+            obs, rew, term, trunc, _ = env.step(act)
+            o.append(obs)
+            a.append(act)
+            r.append(rew)
+            done = term or trunc
+        trajs.append(
+            types.TrajectoryWithRew(
+                obs=np.asarray(o, dtype=np.float32),
+                acts=np.asarray(a),
+                infos=None,
+                terminal=bool(term),
+                rews=np.asarray(r, dtype=np.float32),
+            )
+        )
+        total += len(a)
+    return trajs
+
+
+def make_dataset(env_id: str, n_pairs: int, length: int, seed: int) -> tuple[pc.PreferenceDataset, gym.Env]:
+    rng = np.random.default_rng(seed)
+    trajs = random_episodes(env_id, 4 * n_pairs * length + 1000, seed)
+    quiet = imit_logger.configure(format_strs=[])
+    frags = pc.RandomFragmenter(rng=rng, warning_threshold=0, custom_logger=quiet)(trajs, length, n_pairs)
+    prefs = pc.SyntheticGatherer(temperature=0, sample=False, custom_logger=quiet)(frags).astype(np.float32)
+    dataset = pc.PreferenceDataset()
+    dataset.push(frags, prefs)
+    return dataset, gym.make(env_id)
+
+
+def time_trainer(
+    dataset: pc.PreferenceDataset, env: gym.Env, hidden: tuple[int, ...], epochs: int, seed: int
+) -> float:
+    torch.manual_seed(seed)
+    net = BasicRewardNet(env.observation_space, env.action_space, hid_sizes=hidden)
+    trainer = pc.BasicRewardTrainer(
+        pc.PreferenceModel(net),
+        pc.CrossEntropyRewardLoss(),
+        rng=np.random.default_rng(seed),
+        custom_logger=imit_logger.configure(format_strs=[]),
+    )
+    start = time.perf_counter()
+    trainer.train(dataset, epoch_multiplier=float(epochs))
+    return time.perf_counter() - start
+
+
+def small(dataset: pc.PreferenceDataset, n: int = 64) -> pc.PreferenceDataset:
+    (first, second), prefs = dataset[:n]
+    out = pc.PreferenceDataset()
+    out.push(list(zip(first, second)), np.asarray(prefs, dtype=np.float32))
+    return out
+
+
+def rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="CartPole-v1")
+    parser.add_argument("--pairs", type=int, default=2000)
+    parser.add_argument("--lengths", type=int, nargs="+", default=[3, 50], help="fragment lengths L")
+    parser.add_argument("--epochs", type=int, default=3, help="epochs per timed call")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--threads", type=int, nargs="+", default=[2, 1], help="torch.set_num_threads values")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    args = parser.parse_args()
+    if min(args.pairs, args.epochs, args.rounds, *args.threads, *args.lengths) < 1:
+        print(
+            "imitation_throughput: --pairs, --lengths, --epochs, --rounds, --threads must be >= 1",
+            file=sys.stderr,
+        )
+        return 2
+    import imitation
+
+    load0 = os.getloadavg()
+    print(
+        f"imitation {imitation.__version__}, torch {torch.__version__}, gymnasium {gym.__version__}; "
+        f"torch threads {args.threads}; {os.cpu_count()} cores; load {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}"
+    )
+    nets = {"32x32 (default)": (32, 32), "64x64": (64, 64)}
+    configs = [(name, t) for t in args.threads for name in nets]
+    rows = []
+    for length in args.lengths:
+        dataset, env = make_dataset(args.env, args.pairs, length, args.seed)
+        for name, t in configs:  # warm-up, untimed: torch's lazy imports and first-call costs
+            torch.set_num_threads(t)
+            time_trainer(small(dataset), env, nets[name], 1, args.seed)
+        rss_before = rss_mib()
+        times: dict[tuple[str, int], list[float]] = {c: [] for c in configs}
+        for r in range(args.rounds):
+            for name, t in configs if r % 2 == 0 else configs[::-1]:
+                torch.set_num_threads(t)
+                times[name, t].append(time_trainer(dataset, env, nets[name], args.epochs, args.seed + r))
+        for (name, t), ts in times.items():
+            rate = args.pairs * args.epochs / statistics.median(ts)
+            rows.append({"net": name, "threads": t, "L": length, "pair_epochs_per_s": rate, "seconds": ts})
+            print(
+                f"L={length:<3} BasicRewardNet {name:<16} threads {t}: {rate:8.0f} pair-epochs/s  (median of "
+                f"{len(ts)} x {args.pairs} pairs x {args.epochs} epochs; s: {', '.join(f'{x:.2f}' for x in ts)})"
+            )
+        print(f"L={length:<3} peak RSS {rss_mib():.0f} MiB (before training this L: {rss_before:.0f} MiB)")
+    load1 = os.getloadavg()
+    print(f"load after {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")
+    if args.json is not None:
+        out = {
+            "args": vars(args) | {"json": str(args.json)},
+            "load_before": load0,
+            "load_after": load1,
+            "peak_rss_mib": rss_mib(),
+            "rows": rows,
+        }
+        tmp = args.json.with_name(f".{args.json.name}.tmp")
+        tmp.write_text(json.dumps(out, indent=2) + "\n")
+        os.replace(tmp, args.json)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
