@@ -172,6 +172,9 @@ def load_oracle(oracle_dir: str | os.PathLike[str]) -> QOracle:
         str(desc.get("activation")),
         desc,
     )
+    widths = [int(w.shape[1]) for w in oracle.weights[:-1]]
+    if widths != hidden:
+        raise ValueError(f"{where}: declares hidden {hidden}; the weights have hidden layers {widths}")
     if (oracle.obs_dim, oracle.n_actions) != (desc.get("obs_dim"), desc.get("n_actions")):
         raise ValueError(
             f"{where}: declares obs_dim {desc.get('obs_dim')!r}, n_actions {desc.get('n_actions')!r}; the "
