@@ -225,3 +225,31 @@ def test_oracle_rejects_wrong_observation_width() -> None:
     )
     with pytest.raises(ValueError, match="3 features, the network takes 2"):
         q.q_values(np.zeros((1, 3)))
+
+
+def test_oracle_is_the_projects_advantage_oracle_on_rollout_segments() -> None:
+    import gymnasium as gym
+
+    from rlhf.rollouts import collect_trajectories, fragment
+    from rlhf.teachers import AdvantageOracle, RegretTeacher
+
+    rng = np.random.default_rng(0)
+    q = oracle.QOracle(
+        (rng.normal(size=(4, 16)).astype(np.float32), rng.normal(size=(16, 2)).astype(np.float32)),
+        (np.zeros(16, np.float32), np.zeros(2, np.float32)),
+        "relu",
+        {},
+    )
+    assert isinstance(q, AdvantageOracle)
+    trajs = collect_trajectories(gym.make("CartPole-v1"), None, 400, np.random.default_rng(1))
+    first = fragment(trajs, 50, np.random.default_rng(2), length=8)
+    second = fragment(trajs, 50, np.random.default_rng(3), length=8)
+    adv = q.transition_advantages(first)
+    assert first.absorbing.any()  # some windows run past a termination
+    assert np.all(adv[first.absorbing] == 0.0)
+    live = ~first.absorbing
+    flat = first.observations[:, :-1][live]
+    np.testing.assert_allclose(adv[live], q.advantages(flat)[np.arange(len(flat)), first.actions[live]])
+    labels = RegretTeacher(oracle=q, tie_tol=0.0)(first, second)
+    diff = adv.sum(axis=1) - q.transition_advantages(second).sum(axis=1)
+    np.testing.assert_array_equal(labels, (np.sign(diff) + 1) / 2)

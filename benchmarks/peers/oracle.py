@@ -105,6 +105,18 @@ class QOracle:
         q = self.q_values(observations)
         return q - q.max(axis=1, keepdims=True)
 
+    def transition_advantages(self, segments: Any) -> NDArray[np.float64]:
+        """``(N, L)``: ``A*(o_t, a_t)`` of :class:`rlhf.rollouts.RolloutSegments`, 0 where absorbing.
+
+        This makes a ``QOracle`` an :class:`rlhf.teachers.AdvantageOracle`, so the project's
+        ``RegretTeacher`` and the benchmark's imitation-side ``RegretGatherer`` label from the same A*.
+        """
+        actions = np.asarray(segments.actions, dtype=np.int64)
+        n, length = actions.shape
+        obs = np.asarray(segments.observations)[:, :-1].reshape(n * length, -1)
+        adv = self.advantages(obs)[np.arange(n * length), actions.reshape(-1)].reshape(n, length)
+        return np.where(np.asarray(segments.absorbing, dtype=bool), 0.0, adv)
+
     def greedy(self, observations: NDArray[Any]) -> NDArray[np.int64]:
         """``(n,)``: ``argmax_a Q(o, a)`` (the oracle's policy)."""
         return np.argmax(self.q_values(observations), axis=1).astype(np.int64)
