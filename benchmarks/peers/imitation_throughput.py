@@ -17,7 +17,10 @@ pair-epochs/s = pairs × E / seconds. Each (net, threads) configuration is warme
 torch's lazy imports and first-call costs), then all are timed in alternating order for ``--rounds``
 rounds; the median per configuration is printed, with the load average before and after and the
 process' peak resident memory (``ru_maxrss``, whole process, so it includes torch itself; the
-resident size before the timed rounds is printed beside it). On a machine whose load exceeds its
+resident size before the timed rounds is printed beside it). Beside the wall-clock rate, the rate per
+second of process CPU time (``time.process_time``) is printed: on a machine shared with other jobs
+it approximates what one free core would do (for 1 thread; with 2 threads, spinning OpenMP threads
+burn CPU time too, so that figure is a lower bound). On a machine whose load exceeds its
 cores, 2 torch threads can be much slower than 1 (OpenMP threads wait for each other); both are shown.
 """
 
@@ -86,7 +89,8 @@ def make_dataset(env_id: str, n_pairs: int, length: int, seed: int) -> tuple[pc.
 
 def time_trainer(
     dataset: pc.PreferenceDataset, env: gym.Env, hidden: tuple[int, ...], epochs: int, seed: int
-) -> float:
+) -> tuple[float, float]:
+    """``(wall seconds, process CPU seconds)`` of one ``trainer.train`` call."""
     torch.manual_seed(seed)
     net = BasicRewardNet(env.observation_space, env.action_space, hid_sizes=hidden)
     trainer = pc.BasicRewardTrainer(
@@ -95,9 +99,9 @@ def time_trainer(
         rng=np.random.default_rng(seed),
         custom_logger=imit_logger.configure(format_strs=[]),
     )
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     trainer.train(dataset, epoch_multiplier=float(epochs))
-    return time.perf_counter() - start
+    return time.perf_counter() - start, time.process_time() - cpu
 
 
 def small(dataset: pc.PreferenceDataset, n: int = 64) -> pc.PreferenceDataset:
@@ -144,17 +148,23 @@ def main() -> int:
             torch.set_num_threads(t)
             time_trainer(small(dataset), env, nets[name], 1, args.seed)
         rss_before = rss_mib()
-        times: dict[tuple[str, int], list[float]] = {c: [] for c in configs}
+        times: dict[tuple[str, int], list[tuple[float, float]]] = {c: [] for c in configs}
         for r in range(args.rounds):
             for name, t in configs if r % 2 == 0 else configs[::-1]:
                 torch.set_num_threads(t)
                 times[name, t].append(time_trainer(dataset, env, nets[name], args.epochs, args.seed + r))
         for (name, t), ts in times.items():
-            rate = args.pairs * args.epochs / statistics.median(ts)
-            rows.append({"net": name, "threads": t, "L": length, "pair_epochs_per_s": rate, "seconds": ts})
+            walls, cpus = [w for w, _ in ts], [c for _, c in ts]
+            rate = args.pairs * args.epochs / statistics.median(walls)
+            cpu_rate = args.pairs * args.epochs / statistics.median(cpus)
+            rows.append(
+                {"net": name, "threads": t, "L": length, "pair_epochs_per_s": rate,
+                 "pair_epochs_per_cpu_s": cpu_rate, "seconds": walls, "cpu_seconds": cpus}
+            )  # fmt: skip
             print(
-                f"L={length:<3} BasicRewardNet {name:<16} threads {t}: {rate:8.0f} pair-epochs/s  (median of "
-                f"{len(ts)} x {args.pairs} pairs x {args.epochs} epochs; s: {', '.join(f'{x:.2f}' for x in ts)})"
+                f"L={length:<3} BasicRewardNet {name:<16} threads {t}: {rate:8.0f} pair-epochs/s wall, "
+                f"{cpu_rate:8.0f} per CPU-second  (median of {len(ts)} x {args.pairs} pairs x {args.epochs} "
+                f"epochs; wall s: {', '.join(f'{x:.2f}' for x in walls)})"
             )
         print(f"L={length:<3} peak RSS {rss_mib():.0f} MiB (before training this L: {rss_before:.0f} MiB)")
     load1 = os.getloadavg()
