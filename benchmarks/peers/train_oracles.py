@@ -13,6 +13,8 @@ The chosen Q-network is exported as ``OUT/ENV/q_net.npz`` + ``OUT/ENV/oracle.jso
 and the exported arrays' greedy policy is evaluated over ``--episodes`` fresh episodes (reset seeds
 ``1000 + i``) in this venv's Gymnasium: that is the oracle return both sides use as the ceiling.
 The export is checked against SB3's network on the evaluation observations (max |ΔQ| printed).
+``--from-checkpoint ZIP`` exports a saved DQN (e.g. the best checkpoint of an interrupted run; its
+``num_timesteps`` is recorded) without training.
 """
 
 from __future__ import annotations
@@ -78,6 +80,9 @@ def main() -> int:
     parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes (>= 20)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--eval-freq", type=int, default=2500, help="steps between checkpoint evaluations")
+    parser.add_argument(
+        "--from-checkpoint", type=Path, default=None, help="export this SB3 DQN .zip instead of training"
+    )
     args = parser.parse_args()
     if args.episodes < 20:
         print(f"train_oracles: --episodes {args.episodes}; expected at least 20", file=sys.stderr)
@@ -94,21 +99,27 @@ def main() -> int:
     zoo = dict(DQN_HYPERPARAMETERS.get(args.env, {}))
     steps = int(zoo.pop("n_timesteps", 100_000) if args.timesteps is None else args.timesteps)
     zoo.pop("n_timesteps", None)
-    start = time.perf_counter()
-    model = DQN("MlpPolicy", args.env, seed=args.seed, device="cpu", verbose=0, **zoo)
-    eval_env = make_vec_env(args.env, n_envs=1, seed=args.seed + 1)
-    callback = EvalCallback(
-        eval_env,
-        n_eval_episodes=5,
-        eval_freq=args.eval_freq,
-        best_model_save_path=str(folder / "sb3"),
-        deterministic=True,
-        verbose=0,
-    )
-    model.learn(total_timesteps=steps, callback=callback)
-    seconds = time.perf_counter() - start
-    last_returns, _ = evaluate(_Greedy(model), args.env, args.episodes, seed0=5000)
-    best = DQN.load(folder / "sb3" / "best_model.zip", device="cpu")
+    if args.from_checkpoint is None:
+        start = time.perf_counter()
+        model = DQN("MlpPolicy", args.env, seed=args.seed, device="cpu", verbose=0, **zoo)
+        eval_env = make_vec_env(args.env, n_envs=1, seed=args.seed + 1)
+        callback = EvalCallback(
+            eval_env,
+            n_eval_episodes=5,
+            eval_freq=args.eval_freq,
+            best_model_save_path=str(folder / "sb3"),
+            deterministic=True,
+            verbose=0,
+        )
+        model.learn(total_timesteps=steps, callback=callback)
+        seconds: float | None = time.perf_counter() - start
+        last: float | None = float(np.mean(evaluate(_Greedy(model), args.env, args.episodes, seed0=5000)[0]))
+        best_eval: float | None = float(callback.best_mean_reward)
+        best = DQN.load(folder / "sb3" / "best_model.zip", device="cpu")
+    else:  # export a checkpoint of an interrupted run (its training settings are then the flags')
+        best = DQN.load(args.from_checkpoint, device="cpu")
+        seconds = last = best_eval = None
+        steps = int(best.num_timesteps)
     linears = [m for m in best.q_net.q_net if isinstance(m, torch.nn.Linear)]
     weights = [m.weight.detach().cpu().numpy().T for m in linears]
     biases = [m.bias.detach().cpu().numpy() for m in linears]
@@ -117,11 +128,12 @@ def main() -> int:
         "source": "SB3 DQN, RL Zoo hyperparameters (rlhf.teachers.DQN_HYPERPARAMETERS), best EvalCallback checkpoint",
         "seed": args.seed,
         "total_timesteps": steps,
+        "from_checkpoint": None if args.from_checkpoint is None else str(args.from_checkpoint),
         "eval_freq": args.eval_freq,
         "hyperparameters": zoo,
-        "best_eval_return_5_episodes": float(callback.best_mean_reward),
-        "last_iterate_mean_return": float(np.mean(last_returns)),
-        "train_seconds": round(seconds, 1),
+        "best_eval_return_5_episodes": best_eval,
+        "last_iterate_mean_return": last,
+        "train_seconds": None if seconds is None else round(seconds, 1),
         "versions": {"stable_baselines3": sb3_version(), "torch": torch.__version__},
     }
     save_oracle(folder, weights, biases, info)
@@ -138,8 +150,8 @@ def main() -> int:
     save_oracle(folder, weights, biases, info)
     print(
         f"{args.env}: oracle return {np.mean(returns):.1f} ± {np.std(returns):.1f} over {args.episodes} "
-        f"episodes (last iterate {np.mean(last_returns):.1f}); max |ΔQ| export vs SB3 {gap:.2e}; "
-        f"{seconds:.0f} s; load {os.getloadavg()[0]:.1f} -> {folder}"
+        f"episodes (last iterate {last}); max |ΔQ| export vs SB3 {gap:.2e}; "
+        f"{steps} steps, {seconds} s; load {os.getloadavg()[0]:.1f} -> {folder}"
     )
     return 0
 
