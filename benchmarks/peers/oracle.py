@@ -10,8 +10,8 @@ instead
 
 ``Q(o) = W_k relu(... relu(W_0 o + b_0) ...) + b_k`` over the flat float32 observation, which is
 what SB3's DQN ``MlpPolicy`` computes (its features extractor only flattens). This module needs only
-numpy and the standard library; it reads and writes files through the project's ``rlhf/io.py``
-(loaded as a single file, see :func:`project_io`).
+numpy and the standard library; it reads and writes files through the project's ``rlhf.io``
+(in imitation's venv without importing the rest of ``rlhf``, see :func:`project_io`).
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import sys
+import types
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,22 +33,19 @@ ACTIVATIONS = ("relu", "tanh")
 
 
 def project_io() -> Any:
-    """The project's ``rlhf/io.py``, loaded as a single module from the repository (both venvs).
+    """The project's ``rlhf.io`` module, in either venv.
 
-    Loading the file rather than ``import rlhf.io`` keeps imitation's venv from importing the whole
-    ``rlhf`` package (written for gymnasium 1.x and SB3 ≥ 2.3); the module needs only numpy.
+    In the project's venv ``rlhf`` is installed: plain ``import rlhf.io``. In imitation's venv it is
+    not, and importing the whole package (written for gymnasium 1.x and SB3 ≥ 2.3) is not wanted, so
+    ``rlhf`` is registered as a bare package over the repository's ``rlhf/`` folder (its
+    ``__init__`` not run) and only ``rlhf.io`` and what it imports (``rlhf.safe_json``: numpy and
+    the standard library) are loaded from it.
     """
-    name = "_peers_rlhf_io"
-    if name in sys.modules:
-        return sys.modules[name]
-    path = Path(__file__).resolve().parents[2] / "rlhf" / "io.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    if spec is None or spec.loader is None:  # pragma: no cover - the file ships with the repo
-        raise ImportError(f"cannot load {path}")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses look their module up while the class is built
-    spec.loader.exec_module(module)
-    return module
+    if "rlhf" not in sys.modules and importlib.util.find_spec("rlhf") is None:
+        package = types.ModuleType("rlhf")
+        package.__path__ = [str(Path(__file__).resolve().parents[2] / "rlhf")]
+        sys.modules["rlhf"] = package
+    return importlib.import_module("rlhf.io")
 
 
 @dataclass(frozen=True)

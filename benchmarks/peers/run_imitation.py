@@ -24,7 +24,8 @@ The reward net is imitation's ``BasicRewardNet`` (state + action, 32×32, ``Runn
 normalisation as in imitation's examples). The learning curve: after every iteration the agent's
 deterministic policy is evaluated on the **true** reward over ``--eval-episodes`` episodes (reset
 seeds ``10_000 + i``); ``queries_used`` is the number of pairs labelled so far (counted in the
-gatherer). Seeds give the same schedule, so the curve is the mean over seeds at each point.
+gatherer, with the fraction answered 0.5, ``tie_fraction_per_seed``). Seeds give the same schedule,
+so the curve is the mean over seeds at each point.
 
 "Queries to 90 %": the first ``queries_used`` at which the agent's true return reaches
 ``R_random + 0.9 (R_oracle − R_random)`` (the oracle's and a uniform-random policy's mean returns on
@@ -77,11 +78,13 @@ class CountingSyntheticGatherer(pc.SyntheticGatherer):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
-        self.n_labelled = 0
+        self.n_labelled = self.n_ties = 0
 
     def __call__(self, fragment_pairs: Sequence[Any]) -> np.ndarray:
+        labels = super().__call__(fragment_pairs)
         self.n_labelled += len(fragment_pairs)
-        return super().__call__(fragment_pairs)
+        self.n_ties += int(np.sum(labels == 0.5))
+        return labels
 
 
 class RegretGatherer(pc.PreferenceGatherer):
@@ -104,7 +107,7 @@ class RegretGatherer(pc.PreferenceGatherer):
         if beta is not None and rng is None:
             raise ValueError("RegretGatherer: a Boltzmann teacher (beta set) needs an rng")
         self.oracle, self.beta, self.rng = oracle, beta, rng
-        self.n_labelled = 0
+        self.n_labelled = self.n_ties = 0
 
     def score(self, fragment: Any) -> float:
         adv = self.oracle.advantages(np.asarray(fragment.obs[:-1]))
@@ -114,7 +117,9 @@ class RegretGatherer(pc.PreferenceGatherer):
         self.n_labelled += len(fragment_pairs)
         diff = np.array([self.score(f1) - self.score(f2) for f1, f2 in fragment_pairs], dtype=np.float64)
         if self.beta is None:
-            return ((np.sign(diff) + 1) / 2).astype(np.float32)
+            labels = ((np.sign(diff) + 1) / 2).astype(np.float32)
+            self.n_ties += int(np.sum(labels == 0.5))
+            return labels
         p = 1.0 / (1.0 + np.exp(-np.clip(self.beta * diff, -50, 50)))
         assert self.rng is not None
         return self.rng.binomial(n=1, p=p).astype(np.float32)
@@ -194,7 +199,13 @@ def run_one(args: argparse.Namespace, method: str, seed: int, oracle: QOracle | 
     start = time.perf_counter()
     trainer.train(total_timesteps=args.timesteps, total_comparisons=args.queries, callback=evaluate)
     wall = time.perf_counter() - start
-    return {"seed": seed, "wall_seconds": wall, "curve": curve, "n_labelled": gatherer.n_labelled}
+    return {
+        "seed": seed,
+        "wall_seconds": wall,
+        "curve": curve,
+        "n_labelled": gatherer.n_labelled,
+        "tie_fraction": gatherer.n_ties / max(gatherer.n_labelled, 1),
+    }
 
 
 def first_reaching(curve: list[list[float]], threshold: float) -> int | None:
@@ -222,6 +233,7 @@ def summarise(runs: list[dict[str, Any]], threshold: float) -> dict[str, Any]:
         "queries_to_90": to90,
         "seeds": [run["seed"] for run in runs],
         "per_seed_final_return": [float(x) for x in finals],
+        "tie_fraction_per_seed": [run["tie_fraction"] for run in runs],
     }
 
 
