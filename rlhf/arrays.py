@@ -99,7 +99,9 @@ def compact_transition(transition: Transition, n_states: int, n_actions: int) ->
     Dense products are the fastest for small MDPs; sparse ones keep 10,000-state boards in memory.
     """
     if sp.issparse(transition) and n_states <= DENSE_LIMIT:
-        return np.asarray(sp.csr_matrix(transition).toarray()).reshape(n_states, n_actions, n_states)
+        dense = np.asarray(sp.csr_matrix(transition).toarray()).reshape(n_states, n_actions, n_states)
+        dense.flags.writeable = False  # read-only: the solver cache needs no checksum for it
+        return dense
     return transition
 
 

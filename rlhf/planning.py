@@ -30,11 +30,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
 from rlhf.arrays import (
-    DENSE_LIMIT,
     Transition,
     as_transition,
     check_gamma,
@@ -44,6 +42,8 @@ from rlhf.arrays import (
     check_vector,
 )
 from rlhf.chains import FIRST_DIVERGENCE_CHECK, DivergenceWatch, improper_states, policy_transition
+from rlhf.policy_solver import NonTerminatingPolicyError as NonTerminatingPolicyError
+from rlhf.policy_solver import PolicySolver, policy_solver
 from rlhf.types import PolicyTable
 
 DEFAULT_GAMMA = 0.999
@@ -51,10 +51,6 @@ DEFAULT_GAMMA = 0.999
 
 GREEDY_TIE_TOL = 1e-6
 """Actions whose value is within this of the maximum count as tied in :func:`greedy_policy`."""
-
-
-class NonTerminatingPolicyError(ValueError):
-    """At γ = 1, a policy that never terminates from some start state has no finite value."""
 
 
 # --------------------------------------------------------------------------- kernels
@@ -98,10 +94,10 @@ def solve_policy_systems(
 ) -> NDArray[np.float64]:
     """Solve ``(I − γ P_π) X_π = b_π`` for every policy π, with ``X = 0`` on terminal states.
 
-    The one linear-solve core of ``rlhf``: policy evaluation (``b = R_π``), policy iteration,
-    successor features (``b = Σ_a π φ̄``) and successor representations (``b = I``) all call it.
-    A dense transition matrix with at most :data:`~rlhf.arrays.DENSE_LIMIT` non-terminal states gets
-    one batched dense solve; otherwise each policy gets a sparse LU solve.
+    The one linear-solve entry point of ``rlhf``: policy evaluation (``b = R_π``), policy iteration,
+    successor features (``b = Σ_a π φ̄``) and successor representations (``b = I``) all call it. The
+    work is done by the MDP's cached :class:`~rlhf.policy_solver.PolicySolver` (sparse structure built
+    once; dense batched solves for small systems, reused sparse LU factorisations for large ones).
 
     Args:
         transition: validated ``(S, A, S)`` dense or ``(S·A, S)`` CSR (:func:`rlhf.arrays.as_transition`).
@@ -114,31 +110,9 @@ def solve_policy_systems(
         ``(P, S, ...)``.
 
     Raises:
-        NonTerminatingPolicyError: if a dense system is singular (γ = 1 and a policy that never ends).
+        NonTerminatingPolicyError: if a system is singular (γ = 1 and a policy that never ends).
     """
-    n_pol = policies.shape[0]
-    keep = np.flatnonzero(~terminal_mask)
-    out = np.zeros(rhs.shape)
-    if keep.size == 0 or n_pol == 0:
-        return out
-    tail = rhs.shape[2:]
-    if not sp.issparse(transition) and keep.size <= DENSE_LIMIT:
-        p_pi = np.einsum("psa,sat->pst", policies, transition)[:, keep][:, :, keep]
-        a = np.eye(keep.size)[None] - gamma * p_pi
-        try:
-            x = np.linalg.solve(a, np.asarray(rhs[:, keep]).reshape(n_pol, keep.size, -1))
-        except np.linalg.LinAlgError as e:
-            raise NonTerminatingPolicyError(
-                f"singular system (I - gamma P_pi) at gamma = {gamma}: {e}; a policy never terminates"
-            ) from None
-        out[:, keep] = x.reshape((n_pol, keep.size, *tail))
-        return out
-    for i in range(n_pol):
-        m = sp.csr_matrix(policy_transition(transition, policies[i]))[keep][:, keep]
-        a_i = sp.identity(keep.size, format="csc") - gamma * m.tocsc()
-        sol = spla.splu(a_i).solve(np.asarray(rhs[i, keep], dtype=np.float64).reshape(keep.size, -1))
-        out[i, keep] = sol.reshape((keep.size, *tail))
-    return out
+    return policy_solver(transition, terminal_mask, gamma).solve(policies, rhs)
 
 
 def _policy_values(
@@ -227,27 +201,28 @@ def warm_policy_iteration(
     gamma: float,
     actions: NDArray[np.int64],
     max_iter: int,
+    solver: PolicySolver | None = None,
 ) -> PolicyIterationResult:
     """Policy iteration (γ < 1) from the deterministic policy ``actions (S,)``, on validated arrays.
 
     No argument checks (see :func:`policy_iteration` for the checked entry point): this is the fast path
     of a learner that re-plans at every optimisation step, warm-started from the last step's policy.
     One exact linear solve per round; an action is replaced only where another improves on it by more
-    than ``1e-12 · max|Q|``, so ties never make it cycle.
+    than ``1e-12 · max|Q|``, so ties never make it cycle. ``solver``: the MDP's
+    :class:`~rlhf.policy_solver.PolicySolver` for ``(transition, terminal_mask, gamma)`` (default: the
+    cached one).
     """
-    s_count, a_count = reward_matrix.shape
+    s_count = reward_matrix.shape[0]
+    solve = policy_solver(transition, terminal_mask, gamma) if solver is None else solver
     r = np.array(reward_matrix, dtype=np.float64)
     r[terminal_mask] = 0.0
     states = np.arange(s_count)
     acts = np.array(actions, dtype=np.int64)
-    pi = np.zeros((s_count, a_count))
     q = r
     residual = np.inf
     for _ in range(max_iter):
-        pi[:] = 0.0
-        pi[states, acts] = 1.0
-        v = _policy_values(transition, r, pi, terminal_mask, gamma)
-        q = r + gamma * expected_next(transition, v)
+        v = solve.evaluate_actions(acts, r)
+        q = r + gamma * solve.expected_next(v)
         q[terminal_mask] = 0.0
         best = _argmax_actions(q)
         gain = q[states, best] - q[states, acts]

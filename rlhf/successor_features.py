@@ -34,7 +34,6 @@ from rlhf.arrays import (
     check_gamma,
     check_policies,
     check_terminal_mask,
-    compact_transition,
     readonly,
 )
 from rlhf.chains import improper_states, policy_transition
@@ -43,11 +42,10 @@ from rlhf.planning import (
     DEFAULT_GAMMA,
     GREEDY_TIE_TOL,
     NonTerminatingPolicyError,
-    expected_next,
     max_entropy_optimal_policy,
-    optimal_q_values,
-    solve_policy_systems,
+    warm_policy_iteration,
 )
+from rlhf.policy_solver import PolicySolver, policy_solver
 
 __all__ = [
     "REFERENCE_WEIGHT_VALUES",
@@ -109,13 +107,24 @@ def successor_features(
     phi[term] = 0.0
     if gamma == 1.0:
         check_proper(p, pi, term)
+    solver = policy_solver(p, term, gamma)
     rhs = np.einsum("psa,sak->psk", pi, phi)
-    psi_v = solve_policy_systems(compact_transition(p, s_count, a_count), pi, rhs, term, gamma)
-    psi_q = phi[None] + gamma * np.stack([expected_next(p, v) for v in psi_v])
+    psi_v = solver.solve(pi, rhs)
+    psi_q = phi[None] + gamma * next_values(solver, psi_v)
     psi_q[:, term] = 0.0
     if single:
         return psi_v[0], psi_q[0]
     return psi_v, psi_q
+
+
+def next_values(solver: PolicySolver, x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``(P, S, A, ...)``: ``Σ_s' P(s'|s, a) x_π(s')`` for every policy's ``x (P, S, ...)``, in one
+    sparse product."""
+    n_pol, s_count, tail = x.shape[0], x.shape[1], x.shape[2:]
+    moved = np.moveaxis(x, 0, 1).reshape(s_count, -1)  # (S, P·…)
+    nxt = solver.expected_next(moved).reshape(s_count, solver.n_actions, n_pol, *tail)
+    out: NDArray[np.float64] = np.moveaxis(nxt, 2, 0)
+    return out
 
 
 def policy_value_operators(
@@ -144,7 +153,7 @@ def policy_value_operators(
         check_proper(p, pi, term)
     eye = np.broadcast_to(np.eye(s_count), (pi.shape[0], s_count, s_count)).copy()
     eye[:, term] = 0.0
-    return solve_policy_systems(compact_transition(p, s_count, a_count), pi, eye, term, gamma)
+    return policy_solver(p, term, gamma).solve(pi, eye)
 
 
 # --------------------------------------------------------------------------- the policy set Π
@@ -309,26 +318,32 @@ def generate_policy_set(
             f"generate_policy_set: expected n_policies >= 1 and max_duplicates >= 0, got {n_policies}, {max_duplicates}"
         )
 
-    def plan(w: NDArray[np.float64]) -> NDArray[np.float64]:
-        return max_entropy_optimal_policy(optimal_q_values(p, phi @ w, term, gamma), tie_tol)
+    solver = policy_solver(p, term, gamma)
 
-    excluded: list[NDArray[np.float64]] = []
+    def plan(w: NDArray[np.float64]) -> NDArray[np.float64]:
+        r = phi @ w
+        res = warm_policy_iteration(p, r, term, gamma, np.argmax(r, axis=1), 1000, solver)
+        if not res.converged:
+            raise ValueError("generate_policy_set: policy iteration found no fixed point within 1000 rounds")
+        return max_entropy_optimal_policy(res.q_values, tie_tol)
+
+    seen: set[bytes] = set()
     if true_weights is not None:
         tw = np.asarray(true_weights, dtype=np.float64)
         if tw.shape != (k,):
             raise ValueError(f"true_weights: expected shape ({k},), got {tw.shape}")
-        excluded.append(plan(tw))
+        seen.add(plan(tw).tobytes())
     kept: list[NDArray[np.float64]] = []
     kept_w: list[NDArray[np.float64]] = []
     duplicates = 0
     while len(kept) < n_policies and duplicates < max_duplicates:
         w = rng.choice(values, size=k)
         pi = plan(w)
-        if any(np.array_equal(pi, other) for other in excluded) or any(
-            np.array_equal(pi, other) for other in kept
-        ):
+        key = pi.tobytes()
+        if key in seen:
             duplicates += 1
             continue
+        seen.add(key)
         kept.append(pi)
         kept_w.append(w)
     if not kept:

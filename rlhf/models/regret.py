@@ -27,7 +27,8 @@ from rlhf.arrays import compact_transition
 from rlhf.models.base import ScoreModel
 from rlhf.models.batch import PairBatch, SegmentBatch, signed_pair_index
 from rlhf.models.tabular import LinearScore, TabularScore
-from rlhf.planning import DEFAULT_GAMMA, solve_policy_systems, warm_policy_iteration
+from rlhf.planning import DEFAULT_GAMMA, warm_policy_iteration
+from rlhf.policy_solver import policy_solver
 from rlhf.successor_features import PolicySet
 from rlhf.types import MDPArrays
 
@@ -104,8 +105,10 @@ class RegretScore(ScoreModel):
         self.n_states = s_count
         self._n_actions = a_count
         self.planning_transition = compact_transition(mdp.transition, s_count, a_count)
-        """The numpy ``P`` planning uses (dense up to 1500 states)."""
+        """The numpy ``P`` (dense up to 1500 states), from which the torch one is built."""
         self.terminal_mask = mdp.terminal_mask
+        self.solver = policy_solver(mdp.transition, mdp.terminal_mask, self.gamma)
+        """The MDP's linear solves and planning products (sparse structure built once)."""
         self.expected_features = mdp.expected_features
         sparse = transition_format == "sparse" or (
             transition_format == "auto"
@@ -228,14 +231,14 @@ class SuccessorFeatureRegret(RegretScore):
         term, device = self.terminal_mask, self.device
         if isinstance(self.reward, LinearScore):
             rhs = np.einsum("psa,sak->psk", pol, self.expected_features)
-            psi = solve_policy_systems(self.planning_transition, pol, rhs, term, self.gamma)
+            psi = self.solver.solve(pol, rhs)
             self.psi_v = torch.as_tensor(psi, dtype=torch.float64, device=device)
             self.successor_representation = self.policies = None
         else:
             s_count = self.n_states
             eye = np.broadcast_to(np.eye(s_count), (len(pol), s_count, s_count)).copy()
             eye[:, term] = 0.0
-            m = solve_policy_systems(self.planning_transition, pol, eye, term, self.gamma)
+            m = self.solver.solve(pol, eye)
             self.psi_v = None
             self.successor_representation = torch.as_tensor(m, dtype=torch.float64, device=device)
             self.policies = torch.tensor(np.array(pol), dtype=torch.float64, device=device)
@@ -296,7 +299,13 @@ class ExactRegret(RegretScore):
         r_np = r_flat.detach().cpu().numpy().reshape(s_count, a_count)
         init = np.argmax(r_np, axis=1) if self._actions is None else self._actions
         res = warm_policy_iteration(
-            self.planning_transition, r_np, self.terminal_mask, self.gamma, init, self.max_policy_iterations
+            self.solver.csr,
+            r_np,
+            self.terminal_mask,
+            self.gamma,
+            init,
+            self.max_policy_iterations,
+            self.solver,
         )
         acts = res.actions
         self._actions = acts
@@ -305,11 +314,11 @@ class ExactRegret(RegretScore):
         term, device = self.terminal_mask, self.device
         if isinstance(self.reward, LinearScore):
             rhs = np.einsum("psa,sak->psk", pi, self.expected_features)
-            psi = solve_policy_systems(self.planning_transition, pi, rhs, term, self.gamma)[0]
+            psi = self.solver.solve(pi, rhs)[0]
             return torch.as_tensor(psi, dtype=torch.float64, device=device) @ self.reward.weights
         eye = np.eye(s_count)[None].copy()
         eye[:, term] = 0.0
-        m = solve_policy_systems(self.planning_transition, pi, eye, term, self.gamma)[0]
+        m = self.solver.solve(pi, eye)[0]
         r_pi = r_flat.reshape(s_count, a_count)[
             torch.arange(s_count, device=device), torch.as_tensor(acts, device=device)
         ]
