@@ -238,7 +238,7 @@ def loss_and_gradients(
     loss = F.binary_cross_entropy_with_logits(z, y)
     residual = torch.sigmoid(z).sub_(y)  # n ∂L/∂z
     grads: list[torch.Tensor] = []
-    score_params = list(model.score.parameters())
+    score_params = list(model.score.parameters()) if weight_decay else []
     if weight_decay:
         loss = loss + 0.5 * weight_decay * sum((q**2).sum() for q in score_params)
     if fit_score:

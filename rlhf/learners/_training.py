@@ -80,15 +80,31 @@ class BestParameters:
         self.enabled = enabled
         self.loss = torch.tensor(math.inf, dtype=torch.float64, device=device)
         self.state = [p.detach().clone() for p in params] if enabled else []
+        self.on_host = torch.device(device).type == "cpu"
+        self._best = math.inf
 
     def observe(self, loss: torch.Tensor, params: Sequence[torch.Tensor]) -> None:
         if not self.enabled:
             return
-        with torch.no_grad():
-            better = loss < self.loss
-            self.loss = torch.where(better, loss, self.loss)
-            for b, p in zip(self.state, params):
-                torch.where(better, p, b, out=b)
+        if self.on_host:  # reading a CPU scalar is no device sync: compare in Python, copy when better
+            value = float(loss)
+            if value < self._best:
+                self._best = value
+                self.loss.fill_(value)
+                for b, p in zip(self.state, params):
+                    b.copy_(p.detach())
+            return
+        if torch.is_grad_enabled():
+            with torch.no_grad():
+                self._observe(loss, params)
+        else:
+            self._observe(loss, params)
+
+    def _observe(self, loss: torch.Tensor, params: Sequence[torch.Tensor]) -> None:
+        better = loss < self.loss
+        torch.where(better, loss, self.loss, out=self.loss)
+        for b, p in zip(self.state, params):
+            torch.where(better, p, b, out=b)
 
     def restore_if_better(self, final_loss: float, params: Sequence[torch.nn.Parameter]) -> float:
         """Put the best parameters back if their loss is below ``final_loss``; return the loss kept."""
