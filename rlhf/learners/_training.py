@@ -11,11 +11,13 @@ process), more than a whole hand-derived step costs (``benchmarks/learning.py``)
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Sequence
 from typing import Literal
 
 import torch
 import torch.nn.functional as F
+from stable_baselines3.common.logger import HumanOutputFormat, KVWriter, Logger
 from torch.optim.adam import adam as adam_update
 
 from rlhf.learners._gradients import ScoreVJP, loss_and_gradients
@@ -29,10 +31,13 @@ __all__ = [
     "OptimizerName",
     "make_optimizer",
     "objective",
+    "pair_accuracy",
+    "resolve_device",
+    "silent_logger",
     "warmup_factor",
 ]
 
-OptimizerName = Literal["adam", "lbfgs"]
+OptimizerName = Literal["adam", "lbfgs", "quasi_newton"]
 
 
 def make_optimizer(
@@ -68,6 +73,31 @@ def objective(
     if weight_decay:
         loss = loss + 0.5 * weight_decay * sum((p**2).sum() for p in model.score.parameters())
     return loss, logits.detach()
+
+
+def resolve_device(device: str | torch.device = "auto") -> torch.device:
+    """``"auto"`` → CUDA when available, else CPU."""
+    if isinstance(device, torch.device):
+        return device
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        return torch.device(device)
+    except RuntimeError as e:
+        raise ValueError(f"device: {e}") from None
+
+
+def silent_logger(verbose: int) -> Logger:
+    formats: list[KVWriter] = [HumanOutputFormat(sys.stdout)] if verbose >= 1 else []
+    return Logger(folder=None, output_formats=formats)
+
+
+def pair_accuracy(logits: torch.Tensor, labels: torch.Tensor) -> float:
+    decided = labels != 0.5
+    if not bool(decided.any()):
+        return float("nan")
+    correct = (logits[decided] > 0) == (labels[decided] > 0.5)
+    return float(correct.double().mean())
 
 
 class BestParameters:

@@ -15,15 +15,13 @@ with soft labels (Eq. 1) through a ``torch.optim`` optimiser. SB3's conventions:
   ``state_dict``) and the learner's parts (:mod:`rlhf.persistence`); ``device="auto"``; an explicit
   ``seed`` (a ``torch.Generator`` and a NumPy generator; nothing is seeded globally).
 
-With Adam, models that have hand-derived gradients (:mod:`rlhf.learners._gradients`) skip autograd:
-``gradient="auto"`` (the default) uses them, ``"autograd"`` forces autograd; both give the same fit to
-float round-off.
+With Adam, models with hand-derived gradients (:mod:`rlhf.learners._gradients`) skip autograd
+(``gradient="auto"``, the default; ``"autograd"`` forces it): the same fit to float round-off.
 """
 
 from __future__ import annotations
 
 import math
-import sys
 import time
 from abc import abstractmethod
 from dataclasses import dataclass
@@ -34,9 +32,10 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
-from stable_baselines3.common.logger import HumanOutputFormat, KVWriter, Logger
+from stable_baselines3.common.logger import Logger
 
 from rlhf.learners._gradients import analytic_gradient, loss_and_gradients
+from rlhf.learners._second_order import fit_quasi_newton
 from rlhf.learners._training import (
     AnalyticStep,
     AutogradStep,
@@ -45,7 +44,10 @@ from rlhf.learners._training import (
     OptimizerName,
     make_optimizer,
     objective,
+    resolve_device,
 )
+from rlhf.learners._training import pair_accuracy as _accuracy
+from rlhf.learners._training import silent_logger as _silent_logger
 from rlhf.models import (
     BoltzmannScale,
     LinearScore,
@@ -91,31 +93,6 @@ class TrainingDefaults:
     warmup_steps: int = 0
 
 
-def resolve_device(device: str | torch.device = "auto") -> torch.device:
-    """``"auto"`` → CUDA when available, else CPU."""
-    if isinstance(device, torch.device):
-        return device
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        return torch.device(device)
-    except RuntimeError as e:
-        raise ValueError(f"device: {e}") from None
-
-
-def _silent_logger(verbose: int) -> Logger:
-    formats: list[KVWriter] = [HumanOutputFormat(sys.stdout)] if verbose >= 1 else []
-    return Logger(folder=None, output_formats=formats)
-
-
-def _accuracy(logits: torch.Tensor, labels: torch.Tensor) -> float:
-    decided = labels != 0.5
-    if not bool(decided.any()):
-        return float("nan")
-    correct = (logits[decided] > 0) == (labels[decided] > 0.5)
-    return float(correct.double().mean())
-
-
 class PreferenceLearner(Generic[ScoreT]):
     """Common machinery of the learners (use a subclass).
 
@@ -126,7 +103,8 @@ class PreferenceLearner(Generic[ScoreT]):
         learning_rate: optimiser step size (Adam) / initial step (L-BFGS); ``None``: the class default
             (:meth:`training_defaults`).
         n_steps: optimisation steps per :meth:`learn` call; ``None``: the class default.
-        optimizer: ``"adam"`` or ``"lbfgs"`` (strong-Wolfe line search; one iteration per step).
+        optimizer: ``"adam"``, ``"lbfgs"`` (torch's; one iteration per step) or ``"quasi_newton"``
+            (scipy L-BFGS-B to the full-batch optimum, ≤ ``n_steps`` iterations; ``_second_order``).
         batch_size: ``None`` for full batch (default), else pairs per step (fresh random batch each step).
         weight_decay: L2 penalty ``weight_decay · ‖θ‖² / 2`` on the score's parameters (0 by default).
         select_best: keep the parameters with the lowest full-batch training loss seen (full batch only).
@@ -169,8 +147,8 @@ class PreferenceLearner(Generic[ScoreT]):
         warmup_steps: int | None = None,
         gradient: GradientMode = "auto",
     ) -> None:
-        if optimizer not in ("adam", "lbfgs"):
-            raise ValueError(f"optimizer: expected 'adam' or 'lbfgs', got {optimizer!r}")
+        if optimizer not in ("adam", "lbfgs", "quasi_newton"):
+            raise ValueError(f"optimizer: expected 'adam', 'lbfgs' or 'quasi_newton', got {optimizer!r}")
         if gradient not in ("auto", "autograd"):
             raise ValueError(f"gradient: expected 'auto' or 'autograd', got {gradient!r}")
         if isinstance(beta, str):
@@ -390,6 +368,11 @@ class PreferenceLearner(Generic[ScoreT]):
         interval: int,
         cb: BaseCallback | None,
     ) -> None:
+        if cb is not None:
+            cb.on_training_start({"self": self}, {})
+        start = time.perf_counter()
+        if self.optimizer_name == "quasi_newton":
+            return self._fit_quasi_newton(pairs, params, steps, cb)
         n = len(pairs)
         full_batch = self.batch_size is None or self.batch_size >= n
         batches = (
@@ -397,9 +380,6 @@ class PreferenceLearner(Generic[ScoreT]):
         )
         step_fn, scheduler = self._make_step(pairs, params)
         best = BestParameters(params, full_batch and self.select_best, self.device)
-        if cb is not None:
-            cb.on_training_start({"self": self}, {})
-        start = time.perf_counter()
         step = 0
         for step in range(1, steps + 1):
             rows = None if batches is None else batches.next()
@@ -421,6 +401,27 @@ class PreferenceLearner(Generic[ScoreT]):
         self.train_time_ = time.perf_counter() - start
         self.n_steps_done_ = step
         if cb is not None:
+            cb.on_training_end()
+
+    def _fit_quasi_newton(
+        self, pairs: PairBatch, params: list[torch.nn.Parameter], steps: int, cb: BaseCallback | None
+    ) -> None:
+        """``optimizer="quasi_newton"``: one L-BFGS-B solve; ``n_updates`` counts its iterations."""
+        start = time.perf_counter()
+        model = cast("PreferenceModel[ScoreModel]", self.model)
+        vjp = analytic_gradient(self.model.score, pairs) if self.gradient == "auto" else None
+        res = fit_quasi_newton(model, pairs, params, vjp, max_iter=steps, weight_decay=self.weight_decay,
+                               fit_score=self.fit_reward, fit_beta=self.fit_beta)  # fmt: skip
+        self.num_timesteps += len(pairs) * res.n_evals
+        self.n_updates += res.n_iter
+        self.final_loss_ = self.best_loss_ = res.loss
+        self.n_steps_done_, self.train_time_ = res.n_iter, time.perf_counter() - start
+        with torch.no_grad():
+            logits = self.model.logits(pairs)
+        self._record(res.loss, _accuracy(logits, pairs.labels), self.train_time_)
+        if cb is not None:
+            cb.update_locals({"self": self, "step": res.n_iter, "loss_value": res.loss, "logits": logits})
+            cb.on_step()
             cb.on_training_end()
 
     def _finish(
