@@ -44,10 +44,10 @@ from rlhf.learners._training import (
     OptimizerName,
     make_optimizer,
     objective,
+    pair_accuracy,
     resolve_device,
+    silent_logger,
 )
-from rlhf.learners._training import pair_accuracy as _accuracy
-from rlhf.learners._training import silent_logger as _silent_logger
 from rlhf.models import (
     BoltzmannScale,
     LinearScore,
@@ -194,7 +194,7 @@ class PreferenceLearner(Generic[ScoreT]):
         self.n_steps_done_ = 0
         self.final_loss_: float | None = None
         self.best_loss_: float | None = None
-        self._logger = logger if logger is not None else _silent_logger(self.verbose)
+        self._logger = logger if logger is not None else silent_logger(self.verbose)
 
     # ------------------------------------------------------------------ the model
     @classmethod
@@ -392,7 +392,7 @@ class PreferenceLearner(Generic[ScoreT]):
             loss_value = float(loss_t) if (cb is not None or log_now) else math.nan
             if log_now:
                 labels = pairs.labels if rows is None else pairs.labels[rows]
-                self._record(loss_value, _accuracy(logits, labels), time.perf_counter() - start)
+                self._record(loss_value, pair_accuracy(logits, labels), time.perf_counter() - start)
             if cb is not None:
                 cb.update_locals({"self": self, "step": step, "loss_value": loss_value, "logits": logits})
                 if cb.on_step() is False:
@@ -418,7 +418,7 @@ class PreferenceLearner(Generic[ScoreT]):
         self.n_steps_done_, self.train_time_ = res.n_iter, time.perf_counter() - start
         with torch.no_grad():
             logits = self.model.logits(pairs)
-        self._record(res.loss, _accuracy(logits, pairs.labels), self.train_time_)
+        self._record(res.loss, pair_accuracy(logits, pairs.labels), self.train_time_)
         if cb is not None:
             cb.update_locals({"self": self, "step": res.n_iter, "loss_value": res.loss, "logits": logits})
             cb.on_step()
@@ -464,7 +464,7 @@ class PreferenceLearner(Generic[ScoreT]):
         """Fraction of non-tied labels (≠ 0.5) whose preferred segment the model prefers."""
         pairs = self._pairs(dataset)
         with torch.no_grad():
-            return _accuracy(self.model.logits(pairs), pairs.labels)
+            return pair_accuracy(self.model.logits(pairs), pairs.labels)
 
     def gradients(
         self, dataset: PreferenceData, method: Literal["analytic", "autograd"] = "autograd"
