@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from numpy.typing import NDArray
 
-from rlhf.learners._gradients import ScoreVJP, loss_and_gradients
+from rlhf.learners._gradients import ScoreVJP, analytic_gradient, loss_and_gradients
 from rlhf.learners._training import objective
 from rlhf.models import LinearScore, PairBatch, PreferenceModel, ScoreModel, feature_difference
 
@@ -57,11 +57,13 @@ def grouped_feature_differences(
     """The distinct rows ``D (U, K)`` of ``ΔΦ = Φ(first) − Φ(second)``, their counts ``c (U,)`` and
     summed labels ``y (U,)``: the sufficient statistics of a linear partial-return model."""
     dphi = feature_difference(pairs)
-    rows, inverse = torch.unique(dphi, dim=0, return_inverse=True)
-    counts = torch.bincount(inverse, minlength=rows.shape[0]).to(dphi.dtype)
-    ysum = torch.zeros(rows.shape[0], dtype=dphi.dtype, device=dphi.device).index_add_(
-        0, inverse, pairs.labels
-    )
+    arr = np.ascontiguousarray(dphi.detach().cpu().numpy()) + 0.0  # + 0.0: −0.0 and 0.0 are one row
+    keys = arr.view(np.dtype((np.void, arr.dtype.itemsize * arr.shape[1]))).ravel()
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    rows = torch.as_tensor(arr[first], device=dphi.device)
+    inv = torch.as_tensor(inverse.reshape(-1), device=dphi.device)
+    counts = torch.bincount(inv, minlength=rows.shape[0]).to(dphi.dtype)
+    ysum = torch.zeros(rows.shape[0], dtype=dphi.dtype, device=dphi.device).index_add_(0, inv, pairs.labels)
     return rows, counts, ysum
 
 
@@ -136,7 +138,7 @@ def fit_quasi_newton(
     model: PreferenceModel[ScoreModel],
     pairs: PairBatch,
     params: Sequence[torch.nn.Parameter],
-    vjp: ScoreVJP | None,
+    analytic: bool,
     *,
     max_iter: int,
     weight_decay: float,
@@ -150,12 +152,14 @@ def fit_quasi_newton(
         model: the preference model (score and β).
         pairs: all training pairs.
         params: the trainable parameters (score first, then ``log β``), in ``model.parameters()`` order.
-        vjp: the score's hand-derived gradient (:func:`~rlhf.learners._gradients.analytic_gradient`) or None.
+        analytic: use the score's hand-derived gradient where it has one
+            (:func:`~rlhf.learners._gradients.analytic_gradient`); otherwise autograd.
         max_iter: cap on the L-BFGS iterations.
         weight_decay: L2 penalty on the score's parameters.
         fit_score, fit_beta: which parameters are trainable.
         gtol: stop when the largest gradient component is below this.
     """
+    vjp = analytic_gradient(model.score, pairs) if analytic and type(model.score) is not LinearScore else None
     if type(model.score) is LinearScore:
         closure = _grouped_linear_closure(model, pairs, weight_decay, fit_score, fit_beta)
     elif vjp is not None:

@@ -409,8 +409,7 @@ class PreferenceLearner(Generic[ScoreT]):
         """``optimizer="quasi_newton"``: one L-BFGS-B solve; ``n_updates`` counts its iterations."""
         start = time.perf_counter()
         model = cast("PreferenceModel[ScoreModel]", self.model)
-        vjp = analytic_gradient(self.model.score, pairs) if self.gradient == "auto" else None
-        res = fit_quasi_newton(model, pairs, params, vjp, max_iter=steps, weight_decay=self.weight_decay,
+        res = fit_quasi_newton(model, pairs, params, self.gradient == "auto", max_iter=steps, weight_decay=self.weight_decay,
                                fit_score=self.fit_reward, fit_beta=self.fit_beta)  # fmt: skip
         self.num_timesteps += len(pairs) * res.n_evals
         self.n_updates += res.n_iter

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+import scipy.sparse as sp
 import torch
 from numpy.typing import NDArray
 
@@ -116,7 +117,10 @@ class SegmentBatch:
         mask = ~mdp.terminal_mask[s]
         features = None
         if with_features:
-            features = torch.as_tensor(mdp.transition_features(s, a, s2), dtype=torch.float64, device=device)
+            phi = _deterministic_features(mdp, s, a, s2, mask)
+            if phi is None:
+                phi = mdp.transition_features(s, a, s2)
+            features = torch.as_tensor(phi, dtype=torch.float64, device=device)
         return cls(
             torch.tensor(s, dtype=torch.int64, device=device),
             torch.tensor(a, dtype=torch.int64, device=device),
@@ -124,6 +128,34 @@ class SegmentBatch:
             torch.tensor(mask, dtype=torch.float64, device=device),
             features,
         )
+
+
+def _successors(mdp: MDPArrays) -> NDArray[np.int64] | None:
+    """``(S, A)`` the one next state of every (s, a) if the MDP is deterministic, else None."""
+    p = mdp.transition
+    if sp.issparse(p):
+        csr = sp.csr_matrix(p)
+        if csr.nnz != csr.shape[0] or not np.all(np.diff(csr.indptr) == 1) or not np.all(csr.data == 1.0):
+            return None
+        return np.asarray(csr.indices, dtype=np.int64).reshape(mdp.n_states, mdp.n_actions)
+    dense = np.asarray(p)
+    if not np.all(dense.max(axis=2) == 1.0):
+        return None
+    out: NDArray[np.int64] = dense.argmax(axis=2)
+    return out
+
+
+def _deterministic_features(
+    mdp: MDPArrays, s: NDArray[np.int64], a: NDArray[np.int64], s2: NDArray[np.int64], mask: NDArray[np.bool_]
+) -> NDArray[np.float64] | None:
+    """Realised ``φ(s, a, s')`` as the expected ``φ̄(s, a)`` (a gather) where that is exact: on a
+    deterministic MDP whose segments follow its dynamics, ``φ̄(s, a) = φ(s, a, s')`` for the one ``s'``
+    (and ``φ̄ = 0`` on absorbing states, as the realised features are). None otherwise."""
+    nxt = _successors(mdp)
+    if nxt is None or not np.all(nxt[s, a][mask] == s2[mask]):
+        return None
+    phi: NDArray[np.float64] = mdp.expected_features[s, a]
+    return phi
 
 
 @dataclass(frozen=True, eq=False)

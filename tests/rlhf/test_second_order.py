@@ -129,3 +129,11 @@ def test_quasi_newton_is_saved_and_counts_its_iterations(mdp, noisy, tmp_path):
 def test_unknown_optimizer_is_one_clear_error(mdp):
     with pytest.raises(ValueError, match="quasi_newton"):
         PartialReturnLearner(mdp, optimizer="newton")
+
+
+def test_deterministic_mdps_gather_the_same_realised_features(mdp, noisy):
+    """On a deterministic MDP the batch reads φ(s, a, s') as φ̄(s, a); the MDP's own features agree."""
+    a = as_tabular_mdp(mdp)
+    batch = PairBatch.from_dataset(noisy, a, with_features=True).first
+    s, act, s2 = noisy.first.states[:, :-1], noisy.first.actions, noisy.first.states[:, 1:]
+    np.testing.assert_array_equal(batch.features.numpy(), a.transition_features(s, act, s2))
