@@ -73,7 +73,10 @@ class Reference:
     note: str = ""
 
 
-# REFERENCE B3 / B4-bis, measured alone on 2 cores.
+# REFERENCE B3 / B4-bis: the authors' code run alone on a 2-core Xeon (torch 2.13 CPU), recorded 2026-12.
+# Recorded, not measured in this run, so the "×" figures below divide by constants from another day and
+# machine load; benchmarks/end_to_end.py --reference PATH measures U1/U3 side by side.
+RECORDED_ON = "REFERENCE B3/B4-bis, recorded 2026-12, 2-core Xeon, alone"
 REF: dict[str, Reference] = {
     "U1": Reference(10.9, 1000, 30.4, "greedy Â* −0.201, r̂=Â* −2.925"),
     "U2": Reference(165.4, 1000, 171.8, "greedy Â* 1.000, r̂=Â* 1.000"),
@@ -128,7 +131,7 @@ def print_row(r: Row) -> None:
     ref = ""
     if r.ref:
         ref = (
-            f" | ref {r.ref}: train {_fmt(r.ref_train_s)} s ({_fmt(r.ref_step_ms)} ms/step), "
+            f" | recorded ref {r.ref} ({RECORDED_ON}): train {_fmt(r.ref_train_s)} s ({_fmt(r.ref_step_ms)} ms/step), "
             f"total {_fmt(r.ref_total_s)} s, SR {r.ref_scaled_return} | ×{_fmt(r.train_ratio, '.0f')} train"
             f" (×{_fmt(r.train_cpu_ratio, '.0f')} by CPU time)"
             + (f", ×{_fmt(r.e2e_ratio, '.0f')} end-to-end" if r.e2e_ratio else "")

@@ -44,7 +44,10 @@ from rlhf.planning import (  # noqa: E402
 GAMMA = 0.999
 REFERENCE_MDP_100 = ROOT / ".." / "shared" / "data" / "reference_mdps" / "MDP_100.json"
 
-# REFERENCE B3 (reference code, 2-core CPU), seconds.
+# REFERENCE B3 (the authors' code run alone on a 2-core Xeon, torch 2.13 CPU, 2026-12), seconds. These are
+# *recorded*, not measured in this run: the "rec / ours" column divides by constants from another day and
+# machine load. Measured side-by-side ratios: benchmarks/end_to_end.py --reference PATH.
+RECORDED_ON = "REFERENCE B3, recorded 2026-12, 2-core Xeon, alone"
 REFERENCE_TIMES: dict[str, dict[str, float]] = {
     "delivery 10×10": {"VI": 0.023, "VI + π* + eval π*": 0.044, "eval π*": 0.058, "eval uniform": 0.34},
     "MDP_100 10×5": {"VI": 0.010, "VI + π* + eval π*": 0.020, "eval π*": 0.009, "eval uniform": 0.81},
@@ -98,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     cases.append((f"random {n}×{n}", lambda: generate_random_board(args.board_seed, shape=(n, n)).compile()))
 
     print(f"numpy {np.__version__}; γ = {GAMMA}; median of {args.repeats} runs")
-    header = f"{'MDP':<16} {'unit':<20} {'ours (s)':>10} {'reference (s)':>14} {'ref / ours':>11}"
+    print(f"reference column: {RECORDED_ON} (recorded, not run here)")
+    header = f"{'MDP':<16} {'unit':<20} {'ours (s)':>10} {'rec. ref (s)':>14} {'rec / ours':>11}"
     print(header)
     print("-" * len(header))
     for name, build in cases:
