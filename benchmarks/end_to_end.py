@@ -15,7 +15,9 @@ Units:
   full-batch steps (the reference: 800 × 512-pair minibatch steps), r̂'s max-entropy policy scored.
 * ``board30``: a 30×30 random board: the policy set (the reference's rule: ≤ 100 policies, stop after 100
   duplicates), then successor features (ψ_V and ψ_Q) of 100 policies (Π's plus random stochastic ones).
-* ``board100``: a 100×100 random board (10,000 states), 1000 labels, 6-feature SF regret fit end to end.
+* ``board100``: a 100×100 random board (10,000 states; ``--board`` sets the side), 1000 labels, 6-feature
+  SF regret fit end to end. (At 100×100 the labeler, ``rlhf.labelers.SegmentStatistics.from_mdp``, builds
+  dense ``(S, A, S, K)`` arrays — ≈ 19 GB — so this unit runs out of memory before the learner starts.)
 * ``million``: 1M stochastic labels on MDP_100: P_Σr and SF regret (``optimizer="quasi_newton"``), exact
   regret (Adam, 500 steps).
 
@@ -133,8 +135,12 @@ def board30() -> dict[str, Any]:
             "sf_policies": len(policies), "psi_mb": (psi_v.nbytes + psi_q.nbytes) / 2**20}  # fmt: skip
 
 
+BIG_BOARD = [100]
+
+
 def board100() -> dict[str, Any]:
-    mdp = generate_random_board(0, shape=(100, 100)).compile()
+    n = BIG_BOARD[0]
+    mdp = generate_random_board(0, shape=(n, n)).compile()
     ev = PolicyEvaluator.from_mdp(mdp)
     ds = make_synthetic_dataset(mdp, 1000, np.random.default_rng(0), label_model="regret", noise="noiseless")
     learner = RegretLearner(mdp, n_policies=20).learn(ds)
@@ -203,7 +209,9 @@ def main(argv: list[str] | None = None) -> int:
                         choices=["u1", "u3", "board30", "board100", "million"])  # fmt: skip
     parser.add_argument("--reference", type=Path, default=None, help="a checkout of the authors' OA code")
     parser.add_argument("--rounds", type=int, default=1, help="alternations ours / reference per unit")
+    parser.add_argument("--board", type=int, default=100, help="side of the large board (board100)")
     args = parser.parse_args(argv)
+    BIG_BOARD[0] = args.board
     print(f"uptime: {os.popen('uptime').read().strip()}")
     units: dict[str, Callable[[], dict[str, Any]]] = {
         "u1": u1,
