@@ -11,11 +11,13 @@ process), more than a whole hand-derived step costs (``benchmarks/learning.py``)
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Sequence
 from typing import Literal
 
 import torch
 import torch.nn.functional as F
+from stable_baselines3.common.logger import HumanOutputFormat, KVWriter, Logger
 from torch.optim.adam import adam as adam_update
 
 from rlhf.learners._gradients import ScoreVJP, loss_and_gradients
@@ -29,10 +31,13 @@ __all__ = [
     "OptimizerName",
     "make_optimizer",
     "objective",
+    "pair_accuracy",
+    "resolve_device",
+    "silent_logger",
     "warmup_factor",
 ]
 
-OptimizerName = Literal["adam", "lbfgs"]
+OptimizerName = Literal["adam", "lbfgs", "quasi_newton"]
 
 
 def make_optimizer(
@@ -70,6 +75,31 @@ def objective(
     return loss, logits.detach()
 
 
+def resolve_device(device: str | torch.device = "auto") -> torch.device:
+    """``"auto"`` → CUDA when available, else CPU."""
+    if isinstance(device, torch.device):
+        return device
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        return torch.device(device)
+    except RuntimeError as e:
+        raise ValueError(f"device: {e}") from None
+
+
+def silent_logger(verbose: int) -> Logger:
+    formats: list[KVWriter] = [HumanOutputFormat(sys.stdout)] if verbose >= 1 else []
+    return Logger(folder=None, output_formats=formats)
+
+
+def pair_accuracy(logits: torch.Tensor, labels: torch.Tensor) -> float:
+    decided = labels != 0.5
+    if not bool(decided.any()):
+        return float("nan")
+    correct = (logits[decided] > 0) == (labels[decided] > 0.5)
+    return float(correct.double().mean())
+
+
 class BestParameters:
     """The parameters with the lowest (full-batch) loss seen, kept on the device: no host sync per step.
 
@@ -80,15 +110,31 @@ class BestParameters:
         self.enabled = enabled
         self.loss = torch.tensor(math.inf, dtype=torch.float64, device=device)
         self.state = [p.detach().clone() for p in params] if enabled else []
+        self.on_host = torch.device(device).type == "cpu"
+        self._best = math.inf
 
     def observe(self, loss: torch.Tensor, params: Sequence[torch.Tensor]) -> None:
         if not self.enabled:
             return
-        with torch.no_grad():
-            better = loss < self.loss
-            self.loss = torch.where(better, loss, self.loss)
-            for b, p in zip(self.state, params):
-                torch.where(better, p, b, out=b)
+        if self.on_host:  # reading a CPU scalar is no device sync: compare in Python, copy when better
+            value = float(loss)
+            if value < self._best:
+                self._best = value
+                self.loss.fill_(value)
+                for b, p in zip(self.state, params):
+                    b.copy_(p.detach())
+            return
+        if torch.is_grad_enabled():
+            with torch.no_grad():
+                self._observe(loss, params)
+        else:
+            self._observe(loss, params)
+
+    def _observe(self, loss: torch.Tensor, params: Sequence[torch.Tensor]) -> None:
+        better = loss < self.loss
+        torch.where(better, loss, self.loss, out=self.loss)
+        for b, p in zip(self.state, params):
+            torch.where(better, p, b, out=b)
 
     def restore_if_better(self, final_loss: float, params: Sequence[torch.nn.Parameter]) -> float:
         """Put the best parameters back if their loss is below ``final_loss``; return the loss kept."""
