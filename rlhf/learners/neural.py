@@ -1,0 +1,378 @@
+"""Neural learners of r̂ and Â* from rollout preferences — no tabular MDP needed (issue 10; SPEC §2–§4).
+
+==============================  =====================================================  =========================
+learner                         score model                                            reading
+==============================  =====================================================  =========================
+:class:`NeuralRewardLearner`     MLP ``r̂(o, a)`` under partial return (Eq. 2)           a reward for RL
+:class:`NeuralAdvantageLearner`  the same MLP fitted to regret preferences → ``Â*(o, a)``  :meth:`~NeuralAdvantageLearner.greedy_policy` (§7)
+:class:`NeuralRegretLearner`     r̂ with a Bellman-consistent Q-network (regret, Eq. 3, 5)  a reward for RL; greedy Q
+==============================  =====================================================  =========================
+
+All take any Gymnasium ``Box`` or ``Discrete`` observation space (:class:`~rlhf.models.rollout_batch.ObservationEncoder`)
+and a ``Discrete`` action space (one output head per action), and learn from a
+:class:`~rlhf.rollouts.RolloutPreferences`: minibatch Adam over epochs, early stopping on a held-out
+split (the parameters with the lowest held-out loss are kept), an ensemble of ``n_members`` members
+(each on its own bootstrap resample of the pairs), ``device="auto"``, one explicit ``seed`` (a
+``torch.Generator``: initial weights, split, minibatches, bootstrap; nothing global), an SB3 ``Logger``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any, cast
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn.functional as F
+from numpy.typing import NDArray
+from stable_baselines3.common.logger import HumanOutputFormat, KVWriter, Logger
+
+from rlhf.learners.base import resolve_device
+from rlhf.models import MLPScore, PairBatch, ScoreModel
+from rlhf.models.neural import ActionHeads, BellmanRegretScore, ScoreEnsemble, member_differences
+from rlhf.models.rollout_batch import ObservationEncoder, rollout_pairs
+from rlhf.rollouts import RolloutPreferences
+
+__all__ = [
+    "GreedyActionPolicy",
+    "NeuralAdvantageLearner",
+    "NeuralLearner",
+    "NeuralRegretLearner",
+    "NeuralRewardLearner",
+    "discrete_actions",
+]
+
+
+def discrete_actions(space: gym.Space[Any], what: str = "the neural learners") -> int:
+    """``A`` of a ``Discrete`` action space.
+
+    Raises:
+        ValueError: any other action space (one line, with what works instead).
+    """
+    if isinstance(space, gym.spaces.Discrete):
+        return int(space.n)
+    raise ValueError(
+        f"action space {space}: {what} need Discrete actions (one output head per action); for continuous "
+        "actions learn r̂ with a model of (o, a) and train SAC/PPO on it, or discretise the actions"
+    )
+
+
+def _logger(verbose: int) -> Logger:
+    formats: list[KVWriter] = [HumanOutputFormat(sys.stdout)] if verbose >= 1 else []
+    return Logger(folder=None, output_formats=formats)
+
+
+class NeuralLearner:
+    """The training machinery of the neural learners (use a subclass).
+
+    Args:
+        observation_space: the env's observation space (``Box`` or ``Discrete``).
+        action_space: the env's action space (``Discrete``).
+        hidden_sizes: hidden widths of the MLP(s).
+        n_members: ensemble size ``k`` (1 = a single model).
+        bootstrap: with ``k > 1``, weight each member's pairs by Poisson(1) draws (a bootstrap resample).
+        beta: the Boltzmann scale β of the preference model (fixed).
+        learning_rate: Adam's step size.
+        batch_size: pairs per minibatch.
+        n_epochs: most passes over the training pairs.
+        validation_fraction: share of pairs held out for early stopping (0: none; train ``n_epochs``).
+        patience: stop after this many epochs without a lower held-out loss.
+        weight_decay: L2 penalty ``weight_decay · ‖θ‖² / 2``.
+        seed: seeds everything random in the learner.
+        device: ``"auto"`` (CUDA if available), ``"cpu"``, ``"cuda"``, or a ``torch.device``.
+        logger: an SB3 ``Logger`` (``train/loss``, ``val/loss``, ``val/accuracy`` per epoch).
+        verbose: 1 prints the logged values when no ``logger`` is given.
+        num_threads: torch intra-op threads while :meth:`learn` runs (``None``: torch's setting).
+    """
+
+    model: ScoreModel
+
+    def __init__(
+        self,
+        observation_space: gym.Space[Any],
+        action_space: gym.Space[Any],
+        *,
+        hidden_sizes: Sequence[int] = (64, 64),
+        n_members: int = 1,
+        bootstrap: bool = True,
+        beta: float = 1.0,
+        learning_rate: float = 1e-3,
+        batch_size: int = 256,
+        n_epochs: int = 200,
+        validation_fraction: float = 0.1,
+        patience: int = 10,
+        weight_decay: float = 0.0,
+        seed: int = 0,
+        device: str | torch.device = "auto",
+        logger: Logger | None = None,
+        verbose: int = 0,
+        num_threads: int | None = None,
+    ) -> None:
+        checks: dict[str, tuple[object, bool, str]] = {
+            "n_members": (n_members, n_members >= 1, ">= 1"),
+            "beta": (beta, beta > 0 and math.isfinite(beta), "a positive finite number"),
+            "learning_rate": (learning_rate, learning_rate > 0, "> 0"),
+            "batch_size": (batch_size, batch_size >= 1, ">= 1"),
+            "n_epochs": (n_epochs, n_epochs >= 1, ">= 1"),
+            "validation_fraction": (validation_fraction, 0 <= validation_fraction < 1, "in [0, 1)"),
+            "patience": (patience, patience >= 1, ">= 1"),
+            "weight_decay": (weight_decay, weight_decay >= 0, ">= 0"),
+        }
+        for name, (value, ok, expected) in checks.items():
+            if not ok:
+                raise ValueError(f"{name}: expected {expected}, got {value!r}")
+        if num_threads is not None and num_threads < 1:
+            raise ValueError(f"num_threads: expected None or >= 1, got {num_threads}")
+        self.encoder = ObservationEncoder.from_space(observation_space)
+        self.n_actions = discrete_actions(action_space)
+        self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
+        self.n_members, self.bootstrap, self.beta = int(n_members), bool(bootstrap), float(beta)
+        self.learning_rate, self.batch_size, self.n_epochs = (
+            float(learning_rate),
+            int(batch_size),
+            int(n_epochs),
+        )
+        self.validation_fraction, self.patience = float(validation_fraction), int(patience)
+        self.weight_decay, self.seed, self.num_threads = float(weight_decay), int(seed), num_threads
+        self.device = resolve_device(device)
+        self.generator = torch.Generator().manual_seed(int(seed))
+        self._logger = logger if logger is not None else _logger(verbose)
+        members = [self._build_member() for _ in range(self.n_members)]
+        model: ScoreModel = members[0] if self.n_members == 1 else ScoreEnsemble(members)
+        self.model = model.to(self.device)
+        self.num_timesteps = 0
+        self.epochs_done_ = 0
+        self.best_epoch_ = 0
+        self.train_time_ = 0.0
+        self.best_val_loss_: float | None = None
+        self.history_: list[dict[str, float]] = []
+
+    def _build_member(self) -> ScoreModel:
+        return MLPScore(
+            self.encoder.dim, self.n_actions, self.hidden_sizes, generator=self.generator, dtype=torch.float32
+        )
+
+    @property
+    def logger(self) -> Logger:
+        return self._logger
+
+    def set_logger(self, logger: Logger) -> None:
+        self._logger = logger
+
+    # ------------------------------------------------------------------ training
+    def _split(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        perm = torch.randperm(n, generator=self.generator)
+        n_val = round(self.validation_fraction * n) if n > 1 else 0
+        n_val = min(n_val, n - 1)
+        return perm[n_val:].to(self.device), perm[:n_val].to(self.device)
+
+    def _loss(self, pairs: PairBatch, weights: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean member cross-entropy + penalty + L2, mean logits (N,) detached)."""
+        diffs, penalty = member_differences(self.model, pairs)
+        logits = self.beta * diffs
+        labels = pairs.labels.expand_as(logits)
+        loss = F.binary_cross_entropy_with_logits(logits, labels, weight=weights) + penalty
+        if self.weight_decay:
+            loss = loss + 0.5 * self.weight_decay * sum((p**2).sum() for p in self.model.parameters())
+        return loss, logits.detach().mean(dim=0)
+
+    def _evaluate(self, pairs: PairBatch, chunk: int = 65_536) -> tuple[float, float]:
+        """(objective, accuracy on non-tied labels) of ``pairs``, without gradients."""
+        total, correct, decided = 0.0, 0, 0
+        with torch.no_grad():
+            for lo in range(0, len(pairs), chunk):
+                rows = torch.arange(lo, min(lo + chunk, len(pairs)), device=self.device)
+                part = pairs[rows]
+                loss, logits = self._loss(part, None)
+                total += float(loss) * len(part)
+                mask = part.labels != 0.5
+                correct += int(((logits > 0) == (part.labels > 0.5))[mask].sum())
+                decided += int(mask.sum())
+        return total / len(pairs), correct / decided if decided else math.nan
+
+    def learn(self, prefs: RolloutPreferences) -> NeuralLearner:
+        """Fit the model to ``prefs`` (continuing from the current parameters); returns ``self``."""
+        pairs = rollout_pairs(prefs, self.encoder, self.device)
+        previous = torch.get_num_threads()
+        if self.num_threads is not None:
+            torch.set_num_threads(self.num_threads)
+        try:
+            self._train(pairs)
+        finally:
+            torch.set_num_threads(previous)
+        return self
+
+    def _train(self, pairs: PairBatch) -> None:
+        train_rows, val_rows = self._split(len(pairs))
+        train, val = pairs[train_rows], (pairs[val_rows] if val_rows.numel() else None)
+        n, k = len(train), self.n_members
+        weights = None
+        if k > 1 and self.bootstrap:
+            rates = torch.ones(k, n, dtype=torch.float64)
+            weights = torch.poisson(rates, generator=self.generator).to(self.device)
+        opt = torch.optim.Adam(self.model.parameters(), lr=self.learning_rate)
+        best_state, best_loss, stale = None, math.inf, 0
+        start = time.perf_counter()
+        for epoch in range(1, self.n_epochs + 1):
+            perm = torch.randperm(n, generator=self.generator).to(self.device)
+            running = 0.0
+            for lo in range(0, n, self.batch_size):
+                rows = perm[lo : lo + self.batch_size]
+                loss, _ = self._loss(train[rows], None if weights is None else weights[:, rows])
+                opt.zero_grad()
+                loss.backward()  # type: ignore[no-untyped-call]
+                opt.step()
+                running += float(loss.detach()) * int(rows.numel())
+                self.num_timesteps += int(rows.numel())
+            record = {"epoch": float(epoch), "train_loss": running / n}
+            if val is not None:
+                record["val_loss"], record["val_accuracy"] = self._evaluate(val)
+            self.history_.append(record)
+            self._log(record, time.perf_counter() - start)
+            self.epochs_done_ = epoch
+            if val is None:
+                continue
+            if record["val_loss"] < best_loss - 1e-7:
+                best_loss, stale, self.best_epoch_ = record["val_loss"], 0, epoch
+                best_state = {key: v.detach().clone() for key, v in self.model.state_dict().items()}
+            else:
+                stale += 1
+                if stale >= self.patience:
+                    break
+        self.train_time_ = time.perf_counter() - start
+        self.pair_epochs_per_second_ = n * self.epochs_done_ / max(self.train_time_, 1e-9)
+        if best_state is not None:
+            self.model.load_state_dict(best_state)
+            self.best_val_loss_ = best_loss
+
+    def _log(self, record: dict[str, float], elapsed: float) -> None:
+        log = self._logger
+        log.record("train/loss", record["train_loss"])
+        if "val_loss" in record:
+            log.record("val/loss", record["val_loss"])
+            log.record("val/accuracy", record["val_accuracy"])
+        log.record("time/time_elapsed", int(elapsed), exclude="tensorboard")
+        log.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
+        log.dump(step=int(record["epoch"]))
+
+    # ------------------------------------------------------------------ reading the model
+    def _heads(self) -> ActionHeads:
+        return cast("ActionHeads", self.model)
+
+    def action_values(self, observations: Any) -> NDArray[np.float64]:
+        """``(n, A)``: the model's per-action output for raw observations ``(n, *obs_shape)`` (the
+        ensemble's mean): r̂(o, ·) for the reward learners, Â*(o, ·) for the advantage learner."""
+        with torch.no_grad():
+            out = self._heads().action_scores(self.encoder.tensor(observations, self.device))
+        return out.to(torch.float64).cpu().numpy()
+
+    def action_value_std(self, observations: Any) -> NDArray[np.float64]:
+        """``(n, A)``: the ensemble members' standard deviation (0 for a single model)."""
+        if not isinstance(self.model, ScoreEnsemble):
+            return np.zeros((*np.shape(self.encoder.encode(observations))[:-1], self.n_actions))
+        with torch.no_grad():
+            each = self.model.member_action_scores(self.encoder.tensor(observations, self.device))
+        return each.std(dim=0, unbiased=False).to(torch.float64).cpu().numpy()
+
+    def predict_proba(self, prefs: RolloutPreferences) -> NDArray[np.float64]:
+        """``(N,)``: the model's ``P(first ≻ second)`` (Eq. 8) for the pairs of ``prefs`` (labels unused)."""
+        pairs = rollout_pairs(prefs, self.encoder, self.device)
+        with torch.no_grad():
+            diffs, _ = member_differences(self.model, pairs)
+        return torch.sigmoid(self.beta * diffs.mean(dim=0)).cpu().numpy()
+
+
+class NeuralRewardLearner(NeuralLearner):
+    """r̂ under the partial-return model (Eq. 2): ``g(o, a) = r̂(o, a)``, an MLP with one head per action
+    (imitation's setting). Its reward: :meth:`action_values` (``rlhf.wrappers.ActionValueReward``)."""
+
+
+class NeuralAdvantageLearner(NeuralLearner):
+    """Â* with the partial-return form (SPEC §4): the same MLP fitted to regret preferences explains
+    them as ``Σ_t Â*(o_t, a_t)``, so it learns an optimal advantage, not a reward. Its behaviour is
+    :meth:`greedy_policy` (``argmax_a Â*(o, a)``, no RL, thesis §7)."""
+
+    def greedy_policy(self) -> GreedyActionPolicy:
+        """``argmax_a Â*(o, a)`` with SB3's ``predict`` contract."""
+        return GreedyActionPolicy(self)
+
+
+class NeuralRegretLearner(NeuralLearner):
+    """r̂ under the regret model without a transition matrix (:class:`~rlhf.models.neural.BellmanRegretScore`).
+
+    Args:
+        gamma: discount of Ṽ* and of the Bellman penalty.
+        temperature: τ of the soft maximum in ``Ṽ*(s) = max_a Q(s, a)`` (0 = hard max).
+        consistency_weight: weight of the Bellman penalty.
+        **kwargs: see :class:`NeuralLearner`.
+    """
+
+    def __init__(
+        self,
+        observation_space: gym.Space[Any],
+        action_space: gym.Space[Any],
+        *,
+        gamma: float = 0.99,
+        temperature: float = 0.0,
+        consistency_weight: float = 1.0,
+        **kwargs: Any,
+    ) -> None:
+        self.gamma, self.temperature, self.consistency_weight = gamma, temperature, consistency_weight
+        super().__init__(observation_space, action_space, **kwargs)
+
+    def _build_member(self) -> ScoreModel:
+        return BellmanRegretScore(
+            self.encoder.dim,
+            self.n_actions,
+            self.hidden_sizes,
+            gamma=self.gamma,
+            temperature=self.temperature,
+            consistency_weight=self.consistency_weight,
+            generator=self.generator,
+        )
+
+    def q_values(self, observations: Any) -> NDArray[np.float64]:
+        """``(n, A)``: the learned ``Q ≈ Q*_r̂`` (mean over members)."""
+        members = self.model.members if isinstance(self.model, ScoreEnsemble) else [self.model]
+        x = self.encoder.tensor(observations, self.device)
+        with torch.no_grad():
+            q = torch.stack([cast("BellmanRegretScore", m).q_values(x) for m in members]).mean(dim=0)
+        return q.to(torch.float64).cpu().numpy()
+
+    def greedy_q_policy(self) -> GreedyActionPolicy:
+        """``argmax_a Q(o, a)``: the policy the learned ``Q*_r̂`` implies (no further RL)."""
+        return GreedyActionPolicy(self, values=self.q_values)
+
+
+class GreedyActionPolicy:
+    """``argmax_a f(o, a)`` of a neural learner's per-action values, with SB3's ``predict`` contract
+    (``stable_baselines3.common.evaluation.evaluate_policy`` and :func:`rlhf.rollouts.project_policy`
+    accept it). A single observation gives an action of shape ``()``, a batch ``(n,)``; ties go to
+    the first action; ``deterministic`` is ignored (the policy is deterministic).
+
+    Args:
+        learner: the learner (its encoder says what one observation looks like).
+        values: ``observations (n, *shape) -> (n, A)``; default ``learner.action_values``.
+    """
+
+    def __init__(self, learner: NeuralLearner, values: Any = None) -> None:
+        self.learner = learner
+        self.values = learner.action_values if values is None else values
+        self.observation_shape = learner.encoder.shape
+
+    def predict(
+        self,
+        observation: Any,
+        state: tuple[NDArray[Any], ...] | None = None,
+        episode_start: NDArray[Any] | None = None,
+        deterministic: bool = False,
+    ) -> tuple[NDArray[np.int64], tuple[NDArray[Any], ...] | None]:
+        obs = np.asarray(observation)
+        single = obs.shape == self.observation_shape
+        batch = obs[None] if single else obs
+        actions = np.argmax(np.asarray(self.values(batch)), axis=-1).astype(np.int64)
+        return (actions.reshape(()) if single else actions), state
