@@ -46,6 +46,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "rlhf_commands.advantage_vs_reward",
         "§7.3: greedy Â* vs greedy Q*_{r=Â*} vs shifted Â*",
     ),
+    "neural": (
+        "rlhf_commands.neural",
+        "any Gymnasium env: greedy Â* vs PPO on neural r̂ (partial return, regret) vs PPO on the true reward",
+    ),
 }
 
 

@@ -30,6 +30,7 @@ import torch
 import torch.nn.functional as F
 from numpy.typing import NDArray
 from stable_baselines3.common.logger import HumanOutputFormat, KVWriter, Logger
+from torch.optim.adam import adam as adam_update
 
 from rlhf.learners.base import resolve_device
 from rlhf.models import MLPScore, PairBatch, ScoreModel
@@ -47,7 +48,7 @@ __all__ = [
 ]
 
 
-def discrete_actions(space: gym.Space[Any], what: str = "the neural learners") -> int:
+def discrete_actions(space: gym.Space[Any], where: str = "action_space") -> int:
     """``A`` of a ``Discrete`` action space.
 
     Raises:
@@ -56,9 +57,52 @@ def discrete_actions(space: gym.Space[Any], what: str = "the neural learners") -
     if isinstance(space, gym.spaces.Discrete):
         return int(space.n)
     raise ValueError(
-        f"action space {space}: {what} need Discrete actions (one output head per action); for continuous "
-        "actions learn r̂ with a model of (o, a) and train SAC/PPO on it, or discretise the actions"
+        f"{where}: expected a Discrete action space (greedy Â* and the neural learners have one output "
+        f"head per action), got {space}; for continuous actions learn r̂ with a model of (o, a) and "
+        "train SAC or PPO on it, or discretise the actions"
     )
+
+
+LearnerT = TypeVar("LearnerT", bound="NeuralLearner")
+
+
+class _Adam:
+    """Adam (betas 0.9, 0.999, eps 1e-8) by ``torch.optim.adam.adam``, the function ``Adam.step`` runs,
+    on moments kept here: constructing ``torch.optim.Adam`` imports TorchDynamo (seconds of CPU on a
+    loaded machine, more than a small fit costs; see :mod:`rlhf.learners._training`)."""
+
+    def __init__(self, params: Sequence[torch.nn.Parameter], lr: float) -> None:
+        self.params: list[torch.Tensor] = [p for p in params if p.requires_grad]
+        self.lr = lr
+        self.exp_avgs = [torch.zeros_like(p) for p in self.params]
+        self.exp_avg_sqs = [torch.zeros_like(p) for p in self.params]
+        self.steps = [torch.zeros((), dtype=torch.float32, device=p.device) for p in self.params]
+        self.fused = all(p.device.type in ("cpu", "cuda") for p in self.params)
+
+    def zero_grad(self) -> None:
+        for p in self.params:
+            p.grad = None
+
+    def step(self) -> None:
+        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in self.params]
+        with torch.no_grad():
+            adam_update(
+                self.params,
+                grads,
+                self.exp_avgs,
+                self.exp_avg_sqs,
+                [],
+                self.steps,
+                foreach=None if self.fused else True,
+                fused=self.fused or None,
+                amsgrad=False,
+                beta1=0.9,
+                beta2=0.999,
+                lr=self.lr,
+                weight_decay=0.0,
+                eps=1e-8,
+                maximize=False,
+            )
 
 
 def _logger(verbose: int) -> Logger:
@@ -73,6 +117,8 @@ class NeuralLearner:
         observation_space: the env's observation space (``Box`` or ``Discrete``).
         action_space: the env's action space (``Discrete``).
         hidden_sizes: hidden widths of the MLP(s).
+        fourier_features: ``F`` > 0 adds fixed Fourier features ``sin/cos(π k x)``, ``k ≤ F``, of a
+            ``Box`` observation (:class:`~rlhf.models.rollout_batch.ObservationEncoder`).
         n_members: ensemble size ``k`` (1 = a single model).
         bootstrap: with ``k > 1``, weight each member's pairs by Poisson(1) draws (a bootstrap resample).
         beta: the Boltzmann scale β of the preference model (fixed).
@@ -86,7 +132,7 @@ class NeuralLearner:
         device: ``"auto"`` (CUDA if available), ``"cpu"``, ``"cuda"``, or a ``torch.device``.
         logger: an SB3 ``Logger`` (``train/loss``, ``val/loss``, ``val/accuracy`` per epoch).
         verbose: 1 prints the logged values when no ``logger`` is given.
-        num_threads: torch intra-op threads while :meth:`learn` runs (``None``: torch's setting).
+        num_threads: torch intra-op threads while :meth:`learn` runs (default 1: small steps are fastest on one thread, and several threads on a shared CPU slow down badly; ``None``: torch's setting).
     """
 
     model: ScoreModel
@@ -97,6 +143,7 @@ class NeuralLearner:
         action_space: gym.Space[Any],
         *,
         hidden_sizes: Sequence[int] = (64, 64),
+        fourier_features: int = 0,
         n_members: int = 1,
         bootstrap: bool = True,
         beta: float = 1.0,
@@ -110,7 +157,7 @@ class NeuralLearner:
         device: str | torch.device = "auto",
         logger: Logger | None = None,
         verbose: int = 0,
-        num_threads: int | None = None,
+        num_threads: int | None = 1,
     ) -> None:
         checks: dict[str, tuple[object, bool, str]] = {
             "n_members": (n_members, n_members >= 1, ">= 1"),
@@ -127,7 +174,7 @@ class NeuralLearner:
                 raise ValueError(f"{name}: expected {expected}, got {value!r}")
         if num_threads is not None and num_threads < 1:
             raise ValueError(f"num_threads: expected None or >= 1, got {num_threads}")
-        self.encoder = ObservationEncoder.from_space(observation_space)
+        self.encoder = ObservationEncoder.from_space(observation_space, fourier_features)
         self.n_actions = discrete_actions(action_space)
         self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
         self.n_members, self.bootstrap, self.beta = int(n_members), bool(bootstrap), float(beta)
@@ -194,7 +241,7 @@ class NeuralLearner:
                 decided += int(mask.sum())
         return total / len(pairs), correct / decided if decided else math.nan
 
-    def learn(self, prefs: RolloutPreferences) -> NeuralLearner:
+    def learn(self: LearnerT, prefs: RolloutPreferences) -> LearnerT:
         """Fit the model to ``prefs`` (continuing from the current parameters); returns ``self``."""
         pairs = rollout_pairs(prefs, self.encoder, self.device)
         previous = torch.get_num_threads()
@@ -214,7 +261,7 @@ class NeuralLearner:
         if k > 1 and self.bootstrap:
             rates = torch.ones(k, n, dtype=torch.float64)
             weights = torch.poisson(rates, generator=self.generator).to(self.device)
-        opt = torch.optim.Adam(self.model.parameters(), lr=self.learning_rate)
+        opt = _Adam(list(self.model.parameters()), self.learning_rate)
         best_state, best_loss, stale = None, math.inf, 0
         start = time.perf_counter()
         for epoch in range(1, self.n_epochs + 1):

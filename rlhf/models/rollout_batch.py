@@ -34,14 +34,28 @@ class ObservationEncoder:
     kind: str
     shape: tuple[int, ...]
     """The observation shape (``()`` for ``Discrete``)."""
-    dim: int
+    raw_dim: int
+    """Length of the flattened (or one-hot) observation."""
+    fourier: int = 0
+    """``F`` > 0 appends ``sin(π k x), cos(π k x)`` for ``k = 1 … F`` of every ``Box`` entry ``x``
+    (fixed Fourier features: lets a small MLP resolve sharp structure of low-dimensional inputs such
+    as grid coordinates)."""
 
     def __post_init__(self) -> None:
-        if self.kind not in ("box", "discrete") or self.dim < 1:
-            raise ValueError(f"ObservationEncoder: bad kind {self.kind!r} or dim {self.dim}")
+        if self.kind not in ("box", "discrete") or self.raw_dim < 1 or self.fourier < 0:
+            raise ValueError(
+                f"ObservationEncoder: bad kind {self.kind!r}, dim {self.raw_dim} or fourier {self.fourier}"
+            )
+        if self.fourier and self.kind != "box":
+            raise ValueError("ObservationEncoder: Fourier features are for Box observations")
+
+    @property
+    def dim(self) -> int:
+        """Length of the encoded vector."""
+        return self.raw_dim * (1 + 2 * self.fourier)
 
     @classmethod
-    def from_space(cls, space: gym.Space[Any]) -> ObservationEncoder:
+    def from_space(cls, space: gym.Space[Any], fourier: int = 0) -> ObservationEncoder:
         """The encoder of ``space``.
 
         Raises:
@@ -50,7 +64,7 @@ class ObservationEncoder:
         if isinstance(space, gym.spaces.Discrete):
             return cls("discrete", (), int(space.n))
         if isinstance(space, gym.spaces.Box) and space.shape and int(np.prod(space.shape)) > 0:
-            return cls("box", tuple(int(d) for d in space.shape), int(np.prod(space.shape)))
+            return cls("box", tuple(int(d) for d in space.shape), int(np.prod(space.shape)), int(fourier))
         raise ValueError(
             f"observation space {space}: the neural models take a Box (flattened) or a Discrete (one-hot) "
             "observation space; flatten others first (e.g. gymnasium.wrappers.FlattenObservation)"
@@ -67,11 +81,20 @@ class ObservationEncoder:
         if n_shape and tuple(obs.shape[obs.ndim - n_shape :]) != self.shape:
             raise ValueError(f"observations: expected shape (..., {self.shape}), got {obs.shape}")
         if self.kind == "box":
-            return obs.reshape(*obs.shape[: obs.ndim - n_shape], self.dim).astype(np.float32)
+            flat = obs.reshape(*obs.shape[: obs.ndim - n_shape], self.raw_dim).astype(np.float32)
+            if not self.fourier:
+                return flat
+            angles = np.pi * flat[..., None] * np.arange(1, self.fourier + 1, dtype=np.float32)
+            parts = [
+                flat,
+                np.sin(angles).reshape(*flat.shape[:-1], -1),
+                np.cos(angles).reshape(*flat.shape[:-1], -1),
+            ]
+            return np.concatenate(parts, axis=-1).astype(np.float32)
         idx = obs.astype(np.int64)
-        if idx.size and (idx.min() < 0 or idx.max() >= self.dim or not np.array_equal(idx, obs)):
-            raise ValueError(f"observations: expected Discrete indices in 0..{self.dim - 1}")
-        out = np.zeros((*idx.shape, self.dim), dtype=np.float32)
+        if idx.size and (idx.min() < 0 or idx.max() >= self.raw_dim or not np.array_equal(idx, obs)):
+            raise ValueError(f"observations: expected Discrete indices in 0..{self.raw_dim - 1}")
+        out = np.zeros((*idx.shape, self.raw_dim), dtype=np.float32)
         np.put_along_axis(out, idx[..., None], 1.0, axis=-1)
         return out
 

@@ -73,10 +73,10 @@ def test_unsupported_observation_space_is_one_line(space: gym.Space) -> None:
 
 
 def test_continuous_actions_refused_with_what_works() -> None:
-    with pytest.raises(ValueError, match=r"need Discrete actions.*SAC/PPO") as e:
+    with pytest.raises(ValueError, match=r"expected a Discrete action space.*SAC or PPO") as e:
         discrete_actions(gym.spaces.Box(-1, 1, (2,)))
     assert "\n" not in str(e.value)
-    with pytest.raises(ValueError, match="need Discrete actions"):
+    with pytest.raises(ValueError, match="expected a Discrete action space"):
         NeuralRewardLearner(gym.spaces.Box(0, 1, (2,)), gym.spaces.Box(-1, 1, (2,)))
 
 
