@@ -65,6 +65,11 @@ class Args:
     envs, 0.99 otherwise)."""
     n_epochs: int = 200
     """Most epochs of the neural learners (early stopping on a 10 % held-out split)."""
+    learning_rate: float = 1e-3
+    """Adam step size of the neural learners."""
+    fourier_features: int | None = None
+    """Fixed Fourier features sin/cos(π k x), k ≤ F, of Box observations (default 8 for delivery envs,
+    whose coordinates lie in [0, 1]; 0 otherwise)."""
     ppo_timesteps: int = 100_000
     """PPO steps per run."""
     eval_every: int = 10_000
@@ -107,8 +112,15 @@ def build_config(args: Args) -> NeuralConfig:
     if args.quick:
         sizes.update(QUICK)
     gamma = args.gamma if args.gamma is not None else (0.999 if namespace == "delivery_env" else 0.99)
+    fourier = args.fourier_features
+    if fourier is None:
+        fourier = 8 if namespace == "delivery_env" else 0
+    if fourier < 0 or not args.learning_rate > 0:
+        raise ValueError("--fourier-features must be >= 0 and --learning-rate > 0")
     return NeuralConfig(
         env_id=args.env,
+        fourier_features=fourier,
+        learning_rate=args.learning_rate,
         n_envs=2 if args.quick else 4,
         env_kwargs=_env_kwargs(args),
         teacher=args.teacher,

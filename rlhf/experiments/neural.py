@@ -90,6 +90,8 @@ class NeuralConfig:
     n_pairs: int = 5000
     gamma: float = 0.99
     hidden_sizes: tuple[int, ...] = (64, 64)
+    fourier_features: int = 0
+    learning_rate: float = 1e-3
     n_epochs: int = 200
     batch_size: int = 256
     ppo_timesteps: int = 100_000
@@ -326,6 +328,8 @@ def run_seed(
     progress(f"seed {seed}: {len(prefs)} labelled pairs")
     kw: dict[str, Any] = {
         "hidden_sizes": config.hidden_sizes,
+        "fourier_features": config.fourier_features,
+        "learning_rate": config.learning_rate,
         "n_epochs": config.n_epochs,
         "batch_size": config.batch_size,
         "seed": seed,

@@ -196,6 +196,7 @@ class NeuralLearner:
         self.best_epoch_ = 0
         self.train_time_ = 0.0
         self.best_val_loss_: float | None = None
+        self.pair_epochs_per_second_ = 0.0
         self.history_: list[dict[str, float]] = []
 
     def _build_member(self) -> ScoreModel:
