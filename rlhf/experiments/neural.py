@@ -197,9 +197,9 @@ def make_oracle(config: NeuralConfig, env: gym.Env[Any, Any], out_dir: Path) -> 
     """The oracle ``config`` asks for (:func:`check_oracle`); a DQN one is trained once and cached."""
     kind = check_oracle(config, env, out_dir)
     if kind == "tabular":
-        base = env.unwrapped
+        base = cast("RewardMDP", env.unwrapped)
         oracle = TabularAdvantageOracle.from_mdp(base, gamma=config.gamma)
-        ev = PolicyEvaluator.from_mdp(cast("RewardMDP", base), gamma=config.gamma)
+        ev = PolicyEvaluator.from_mdp(base, gamma=config.gamma)
         return Oracle(oracle, "tabular", float(ev.optimal_return))
     if kind == "none":
         return Oracle(None, "none", None)
