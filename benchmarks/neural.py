@@ -28,7 +28,7 @@ import numpy as np
 import delivery_env  # noqa: F401  (registers the envs)
 from rlhf.evaluation import PolicyEvaluator
 from rlhf.learners import AdvantageLearner
-from rlhf.learners.neural import NeuralAdvantageLearner, NeuralRewardLearner
+from rlhf.learners.neural import NeuralAdvantageLearner, NeuralRegretLearner, NeuralRewardLearner
 from rlhf.rollouts import collect_pairs, projected_scaled_return
 from rlhf.teachers import RegretTeacher, TabularAdvantageOracle, label_pairs
 
@@ -67,23 +67,27 @@ def exact_comparison(env: gym.Env, n_pairs: int, seed: int, **learner: Any) -> d
     }
 
 
-def throughput(n_pairs: int, epochs: int, batch_size: int) -> dict[str, Any]:
+def throughput(n_pairs: int, epochs: int, batch_sizes: list[int]) -> dict[str, Any]:
+    """Pair-epochs/s of the partial-return and regret learners (2×64 MLPs, L = 3, no held-out split)."""
     env = gym.make("delivery_env/Delivery-v0", observation="coordinates")
     first, second = collect_pairs(env, None, n_pairs, np.random.default_rng(0), pairing="random")
     prefs = label_pairs(first, second, RegretTeacher(oracle=TabularAdvantageOracle.from_mdp(env.unwrapped)))
-    out: dict[str, Any] = {"n_pairs": len(prefs), "batch_size": batch_size, "hidden": [64, 64]}
-    for threads in (1, 2):
-        learner = NeuralRewardLearner(
-            env.observation_space,
-            env.action_space,
-            hidden_sizes=(64, 64),
-            batch_size=batch_size,
-            n_epochs=epochs,
-            validation_fraction=0.0,
-            num_threads=threads,
-            device="cpu",
-        ).learn(prefs)
-        out[f"pair_epochs_per_s_{threads}_thread"] = round(learner.pair_epochs_per_second_)
+    out: dict[str, Any] = {"n_pairs": len(prefs), "epochs": epochs, "hidden": [64, 64]}
+    for cls in (NeuralRewardLearner, NeuralRegretLearner):
+        for batch_size in batch_sizes:
+            for threads in (1, 2):
+                learner = cls(
+                    env.observation_space,
+                    env.action_space,
+                    hidden_sizes=(64, 64),
+                    batch_size=batch_size,
+                    n_epochs=epochs,
+                    validation_fraction=0.0,
+                    num_threads=threads,
+                    device="cpu",
+                ).learn(prefs)
+                key = f"{cls.__name__}_batch{batch_size}_threads{threads}"
+                out[key] = round(learner.pair_epochs_per_second_)
     out["peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     return out
 
@@ -100,7 +104,7 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=256)
     args = parser.parse_args()
     if args.what == "throughput":
-        _emit({"what": "throughput", **throughput(args.pairs or 20_000, 5, args.batch_size)})
+        _emit({"what": "throughput", **throughput(args.pairs or 20_000, 5, [256, 4096])})
         return
     if args.what == "delivery":
         env = gym.make("delivery_env/Delivery-v0", observation="coordinates")

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from rlhf.experiments.neural import METHODS, NeuralConfig, check_oracle, make_env, run_comparison
-from rlhf.experiments.runner import run_folder
+from rlhf.experiments.runner import check_run_folder, run_folder
 from rlhf.io import loads_json
 
 QUICK = {
@@ -134,6 +134,7 @@ def build_config(args: Args) -> NeuralConfig:
 
 
 def run(args: Args) -> int:
+    check_run_folder(args.out, "neural")  # another command's folder: refused before any work
     config = build_config(args)
     seeds = tuple(args.seeds) if args.seeds else (args.seed,)
     env = make_env(config)  # bad env, spaces or oracle: one line before the run folder is touched

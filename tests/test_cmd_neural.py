@@ -78,3 +78,15 @@ def test_bad_input_is_one_line_exit_2(
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and message in err and "\n" not in err
     assert not out.exists()  # nothing written
+
+
+def test_another_commands_folder_is_refused_before_any_work(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "config.json").write_text('{"command": "sweep"}')
+    assert main(["neural", "--env", "Pendulum-v1", "--out", str(out), "--quick"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: --out {out}: is the run folder of `train.py sweep`") and "\n" not in err
+    assert sorted(p.name for p in out.iterdir()) == ["config.json"]
