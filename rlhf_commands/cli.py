@@ -46,6 +46,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "rlhf_commands.advantage_vs_reward",
         "§7.3: greedy Â* vs greedy Q*_{r=Â*} vs shifted Â*",
     ),
+    "online": (
+        "rlhf_commands.online",
+        "the online loop: query selectors × preference models, return vs queries",
+    ),
 }
 
 
