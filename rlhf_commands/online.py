@@ -16,7 +16,7 @@ from typing import Literal
 
 import delivery_env  # noqa: F401  (registers the delivery_env/* ids)
 from rlhf.experiments.online import DEFAULT_METHODS, OnlineSettings, run_online
-from rlhf_commands._run import pick
+from rlhf_commands._flags import pick
 
 QUICK_METHODS: tuple[str, ...] = ("uniform_partial_return", "regret_aware_regret", "greedy_advantage_uniform")
 

@@ -167,9 +167,9 @@ def _learner_factory(
     return lambda seed: AdvantageLearner(mdp, seed=seed, init_std=0.1, n_steps=steps)
 
 
-def _teacher(s: OnlineSettings, env: gym.Env[Any, Any]) -> RegretTeacher | PartialReturnTeacher:
+def _teacher(s: OnlineSettings, mdp: TabularMDP) -> RegretTeacher | PartialReturnTeacher:
     if s.teacher == "regret":
-        return RegretTeacher(oracle=TabularAdvantageOracle.from_mdp(env.unwrapped, s.gamma))
+        return RegretTeacher(oracle=TabularAdvantageOracle.from_mdp(as_tabular_mdp(mdp), s.gamma))
     return PartialReturnTeacher()
 
 
@@ -205,7 +205,7 @@ def run_method_seed(
     )
     loop = OnlineLoop(
         env,
-        _teacher(s, env),
+        _teacher(s, mdp),
         ensemble,
         GreedyAgent(seed=seed),
         make_selector(selector),
