@@ -7,7 +7,8 @@
    gives ``oversampling × n_i`` candidate pairs (:func:`rlhf.rollouts.collect_pairs`: the
    fragmenter, same-start pairs where the env allows it);
 2. **selection**: a :class:`~rlhf.queries.QuerySelector` keeps ``n_i`` of them, scoring them with the
-   reward model (a :class:`~rlhf.queries.PairScorer`);
+   reward model (a :class:`~rlhf.queries.PairScorer`); round 0 selects uniformly unless
+   ``active_first_round`` (the model has seen no label yet);
 3. **labels**: the teacher (:class:`rlhf.teachers.Teacher`) labels them; the labels are written to
    the run folder at once (``labels/round_NNNN.npz``, temp file + rename) together with a digest of
    the pairs they belong to;
@@ -48,7 +49,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Conve
 from stable_baselines3.common.logger import HumanOutputFormat, KVWriter, Logger
 
 from rlhf.io import read_json, read_npz, write_json, write_npz
-from rlhf.queries import PairScorer, QuerySelector
+from rlhf.queries import PairScorer, QuerySelector, UniformSelector
 from rlhf.rollouts import Pairing, PolicyPredictor, RolloutPreferences, RolloutSegments, collect_pairs
 from rlhf.teachers import Teacher
 
@@ -192,6 +193,9 @@ class OnlineLoop:
         model: an :class:`OnlineRewardModel`.
         agent: an :class:`ImprovableAgent`.
         selector: a :class:`~rlhf.queries.QuerySelector`.
+        active_first_round: also use ``selector`` in round 0; by default round 0's queries are chosen
+            uniformly (the model has seen no label yet, so an ensemble's disagreement there reflects
+            only its random initialisation; imitation's initial comparisons are random too).
         n_rounds: rounds of the schedule (round 0 included).
         schedule, initial_fraction: see :func:`query_schedule`.
         oversampling: candidate pairs per query.
@@ -222,6 +226,7 @@ class OnlineLoop:
         epsilon: float = 0.3,
         agent_steps: int = 0,
         pairing: Pairing = "auto",
+        active_first_round: bool = False,
         evaluate: Callable[[PolicyPredictor], float] | None = None,
         run_dir: str | Path | None = None,
         seed: int = 0,
@@ -247,6 +252,7 @@ class OnlineLoop:
         self.oversampling, self.segment_length = int(oversampling), int(segment_length)
         self.epsilon, self.agent_steps, self.pairing = float(epsilon), int(agent_steps), pairing
         self.evaluate = evaluate
+        self.active_first_round = bool(active_first_round)
         self.run_dir = None if run_dir is None else Path(run_dir)
         self.seed = int(seed)
         self.settings = dict(settings or {})
@@ -298,6 +304,7 @@ class OnlineLoop:
             "pairing": self.pairing,
             "seed": self.seed,
             "selector": self.selector.name,
+            "active_first_round": self.active_first_round,
             **self.settings,
         }
 
@@ -400,7 +407,8 @@ class OnlineLoop:
             epsilon=0.0 if policy is None else self.epsilon,
         )
         t1 = time.perf_counter()
-        idx = self.selector.select(first, second, n_i, rng, self.model) if n_i else np.zeros(0, np.int64)
+        selector = self.selector if i > 0 or self.active_first_round else UniformSelector()
+        idx = selector.select(first, second, n_i, rng, self.model) if n_i else np.zeros(0, np.int64)
         q1, q2 = first[idx], second[idx]
         t2 = time.perf_counter()
         labels, replayed = self._ask(i, q1, q2)

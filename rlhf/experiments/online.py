@@ -105,6 +105,7 @@ class OnlineSettings:
     )
     first_round_steps: int = 500
     gamma: float = 0.999
+    active_first_round: bool = False
 
     def __post_init__(self) -> None:
         if self.queries < 1:
@@ -215,6 +216,7 @@ def run_method_seed(
         oversampling=s.oversampling,
         segment_length=s.segment_length,
         epsilon=s.epsilon,
+        active_first_round=s.active_first_round,
         evaluate=_evaluator(env, mdp, s.gamma),
         run_dir=folder,
         seed=seed,
