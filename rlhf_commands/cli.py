@@ -50,6 +50,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "rlhf_commands.neural",
         "any Gymnasium env: greedy Â* vs PPO on neural r̂ (partial return, regret) vs PPO on the true reward",
     ),
+    "online": (
+        "rlhf_commands.online",
+        "the online loop: query selectors × preference models, return vs queries",
+    ),
 }
 
 
