@@ -42,6 +42,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "rlhf_commands.shaping",
         "Fig. 10: Q-learning with r, A*_r and Â*_r as reward (AAC, Wilcoxon)",
     ),
+    "ablation-s7": (
+        "rlhf_commands.ablation_s7",
+        "§7 ablation: authors' protocol → ours one difference at a time (Figs. 9–10)",
+    ),
     "advantage-vs-reward": (
         "rlhf_commands.advantage_vs_reward",
         "§7.3: greedy Â* vs greedy Q*_{r=Â*} vs shifted Â*",

@@ -47,8 +47,11 @@ __all__ = [
     "fig10_cells",
     "run_fig9_cell",
     "run_fig10_cell",
+    "run_table_cell",
     "summarize_fig9",
     "summarize_fig10",
+    "table_cell",
+    "with_table",
 ]
 
 FIG10_REWARDS: tuple[str, ...] = ("true_reward", "optimal_advantage", "learned_advantage")
@@ -267,22 +270,47 @@ def fig10_cells(
     return cells
 
 
+def table_cell(fig10_cell: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The cell that learns the Â* a learned-advantage Fig.-10 cell Q-learns on (``None`` for the
+    other rewards). Steps that differ only in Q-learning settings share it, so Â* is learned once."""
+    adv = fig10_cell.get("advantage")
+    if adv is None:
+        return None
+    keep = ("mdp", "seed", "gamma")
+    return {"experiment": "ablation-s7-table", "version": 1, **{k: fig10_cell[k] for k in keep}, **adv}
+
+
+def run_table_cell(mdp: TabularMDP | MDPArrays, cell: Mapping[str, Any]) -> dict[str, Any]:
+    """Learn the Â* of a :func:`table_cell` (absorbing transitions included)."""
+    protocol = replace(AUTHORS, labels=LabelSettings(round_decimals=cell["round_decimals"]))
+    table, info = _learned_table(as_tabular_mdp(mdp), cell, int(cell["size"]), True, protocol)
+    return {"table": table.tolist(), **info}
+
+
+def with_table(fig10_cell: Mapping[str, Any], table_result: Mapping[str, Any]) -> dict[str, Any]:
+    """A learned-advantage Fig.-10 cell carrying its learned table (so the Q-learning cell is
+    self-contained and its key changes if the table does)."""
+    return {**fig10_cell, "table": table_result["table"]}
+
+
 def run_fig10_cell(
     mdp: TabularMDP | MDPArrays, evaluator: PolicyEvaluator, cell: Mapping[str, Any]
 ) -> dict[str, Any]:
-    """Q-learn one MDP on one reward; the scaled-return curve under the true reward and its AAC."""
+    """Q-learn one MDP on one reward; the scaled-return curve under the true reward and its AAC.
+
+    A learned-advantage cell uses ``cell["table"]`` (:func:`with_table`) or learns Â* itself."""
     arrays = as_tabular_mdp(mdp)
     kind = cell["reward"]
-    info: dict[str, float] = {}
     if kind == "true_reward":
         table = np.asarray(evaluator.reward_matrix)
     elif kind == "optimal_advantage":
         table = np.asarray(evaluator.optimal.advantages)
+    elif "table" in cell:
+        table = np.asarray(cell["table"], dtype=np.float64)
     else:
-        adv = cell["advantage"]
-        sub = {**cell, "labels": adv["labels"], "learner": adv["learner"]}
-        protocol = replace(AUTHORS, labels=LabelSettings(round_decimals=adv["round_decimals"]))
-        table, info = _learned_table(arrays, sub, int(adv["size"]), True, protocol)
+        spec = table_cell(cell)
+        assert spec is not None
+        table = np.asarray(run_table_cell(arrays, spec)["table"], dtype=np.float64)
     settings = QLearningSettings(**cell["qlearning"])
     starts = np.flatnonzero(np.asarray(arrays.initial_state_dist) > 0)
     curve = q_learning_curve(
@@ -301,7 +329,6 @@ def run_fig10_cell(
         "final_scaled_return": float(curve.scaled_returns[-1]),
         "n_steps": curve.n_steps,
         "n_episodes": curve.n_episodes,
-        **info,
     }
 
 
