@@ -12,12 +12,13 @@ and ``summary.txt``.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal, Mapping
 
 from rlhf.experiments.ablation_s7 import (
     ABLATION_STEPS,
+    LEARNER_GRID,
     fig9_cells,
     fig10_cells,
     run_fig9_cell,
@@ -25,7 +26,9 @@ from rlhf.experiments.ablation_s7 import (
     run_table_cell,
     summarize_fig9,
     summarize_fig10,
+    summarize_validation,
     table_cell,
+    validation_cells,
     with_table,
 )
 from rlhf.experiments.runner import cell_key, run_cells, run_folder
@@ -79,6 +82,10 @@ class Args:
     """A small version for tests: 3 MDPs, 300 pairs, 100 learner steps, 5 % of the Q budget."""
     progress: bool = True
     """Show a progress bar."""
+    validate_learner: bool = False
+    """Instead of the ablation: run our protocol's Fig.-9 "with" cells over the Â* learner grid
+    (learning rate × steps × best-loss/last iterate) on the MDPs given (use seeds disjoint from every
+    reported experiment, e.g. --seed 10000 --n-mdps 30) and write validation.json / validation.md."""
 
 
 def run_cell(cell: Mapping[str, Any]) -> dict[str, Any]:
@@ -209,8 +216,46 @@ def _run(args: Args, cells: list[dict[str, Any]], out: Path, desc: str) -> list[
     )
 
 
+def _validate(args: Args, config: dict[str, Any]) -> int:
+    out = args.out or Path("runs/advantage-validation")
+    specs_n = config["resolved"]["n_mdps"]
+    specs = mdp_specs(specs_n, args.seed, args.mdps, args.mdp_limit)
+    sizes = config["resolved"]["sizes"]
+    grid = dict(LEARNER_GRID)
+    if args.quick:
+        grid = {k: replace(v, n_steps=min(v.n_steps, 100)) for k, v in grid.items() if v.n_steps == 1000}
+    per = validation_cells(specs, sizes, args.labels, grid, seed=args.seed, gamma=args.gamma)
+    reference = next(iter(per))
+    with run_folder(out, "advantage-validation") as folder:
+        folder.write_config({**config, "experiment": "advantage-validation", "grid": list(per)})
+        cells = _unique([c for cs in per.values() for c in cs])
+        by_key = dict(zip(map(cell_key, cells), _run(args, cells, out, "validation")))
+        summary = summarize_validation(
+            {k: [by_key[cell_key(c)] for c in cs] for k, cs in per.items()}, reference
+        )
+        lines = [
+            f"| learner | greedy Â* near-opt | vs {reference} (better/worse, p) | Â* as reward near-opt "
+            "| vs ref (better/worse, p) | mean \\|max Â*\\| | mean final loss |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for name, e in summary.items():
+            g, a = e["greedy_advantage"], e["advantage_as_reward"]
+            lines.append(
+                f"| {name} | {g['near_optimal']:.2f} | {g['vs_reference_better']}/{g['vs_reference_worse']}, "
+                f"{fmt_p(g['p'])} | {a['near_optimal']:.2f} | {a['vs_reference_better']}/{a['vs_reference_worse']}, "
+                f"{fmt_p(a['p'])} | {e['mean_abs_max']:.2f} | {e['mean_final_loss']:.4f} |"
+            )
+        table = "\n".join(lines) + "\n"
+        write_json(out / "validation.json", {"experiment": "advantage-validation", "grid": summary})
+        write_text(out / "validation.md", table)
+    print(table, end="")
+    return 0
+
+
 def run(args: Args) -> int:
     config, plan = _resolve(args)
+    if args.validate_learner:
+        return _validate(args, config)
     out = args.out or Path("runs/ablation-s7-quick" if args.quick else "runs/ablation-s7")
     with run_folder(out, "ablation-s7") as folder:
         folder.write_config(config)

@@ -42,6 +42,7 @@ from rlhf.types import MDPArrays, TabularMDP, as_tabular_mdp
 
 __all__ = [
     "ABLATION_STEPS",
+    "LEARNER_GRID",
     "AblationStep",
     "fig9_cells",
     "fig10_cells",
@@ -50,7 +51,9 @@ __all__ = [
     "run_table_cell",
     "summarize_fig9",
     "summarize_fig10",
+    "summarize_validation",
     "table_cell",
+    "validation_cells",
     "with_table",
 ]
 
@@ -397,3 +400,62 @@ def summarize_fig10(
     mean = {k: float(v.mean()) for k, v in aacs.items()}
     order = " > ".join(sorted(mean, key=lambda k: -mean[k]))
     return {"n_mdps": len(names), "aac_mean": mean, "tests": tests, "ordering_slowest_first": order}
+
+
+# --------------------------------------------------------------------------- Â* learner validation
+
+LEARNER_GRID: dict[str, LearnerSettings] = {
+    f"lr{lr:g}-{steps}-{'best' if best else 'last'}": LearnerSettings(
+        learning_rate=lr, n_steps=steps, select_best=best, init="zeros"
+    )
+    for lr in (0.05, 0.5, 2.0)
+    for steps in (1000, 3000)
+    for best in (True, False)
+}
+"""The grid the Â* learner's defaults are chosen on (zero initialisation, full-batch Adam)."""
+
+
+def validation_cells(
+    specs: Sequence[Mapping[str, Any]],
+    sizes: Sequence[int],
+    noises: Sequence[str],
+    grid: Mapping[str, LearnerSettings],
+    *,
+    seed: int,
+    gamma: float = 0.999,
+) -> dict[str, list[dict[str, Any]]]:
+    """Per grid entry, the with-absorbing Fig.-9 cells of our protocol with that learner (one dataset
+    per (MDP, size, labels), shared by every entry)."""
+    out: dict[str, list[dict[str, Any]]] = {}
+    for name, learner in grid.items():
+        step = AblationStep(name, name, replace(PROJECT, learner=learner), ("fig9",))
+        cells = fig9_cells(step, specs, sizes, noises, seed=seed, gamma=gamma)
+        out[name] = [c for c in cells if c["include_absorbing"]]
+    return out
+
+
+def summarize_validation(
+    results: Mapping[str, Sequence[Mapping[str, Any]]], reference: str
+) -> dict[str, dict[str, Any]]:
+    """Per grid entry: near-optimal fractions (> 0.9) of greedy Â* and Â* as a reward, mean
+    ``|max_a Â*|`` over all states, mean final loss, and Wilcoxon against ``reference``'s entry."""
+    ref = results[reference]
+    out = {}
+    for name, rows in results.items():
+        entry: dict[str, Any] = {"n_cells": len(rows)}
+        for use in ("greedy_advantage", "advantage_as_reward"):
+            a = np.array([r[use] for r in rows])
+            b = np.array([r[use] for r in ref])
+            t = wilcoxon_paired(a, b)
+            entry[use] = {
+                "near_optimal": float(np.mean(a > 0.9)),
+                "vs_reference_better": t.n_x_better,
+                "vs_reference_worse": t.n_y_better,
+                "p": t.pvalue,
+            }
+        entry["mean_abs_max"] = float(
+            np.mean([np.abs(np.asarray(r["max_advantage_all_states"])).mean() for r in rows])
+        )
+        entry["mean_final_loss"] = float(np.mean([r["final_loss"] for r in rows]))
+        out[name] = entry
+    return out
