@@ -244,3 +244,29 @@ def test_exact_advantage_with_first_index_plateaus():
     # agent moves right: it reaches the goal and ends optimal.
     assert c.scaled_returns[-1] == pytest.approx(1.0)
     assert np.all(c.q_table[:3, 0] <= 0.0)
+
+
+def test_protocol_cells_run_on_a_grid(mdps):
+    from rlhf.experiments.protocol_cells import (
+        per_state_max_test,
+        run_protocol_advantage_cell,
+        run_protocol_shaping_cell,
+    )
+
+    m = mdps.grid_mdp()
+    ev = PolicyEvaluator.from_mdp(m)
+    base = {"mdp": {"name": "grid"}, "size": 300, "labels": "noiseless", "seed": 0, "gamma": 0.999}
+    res = {
+        inc: run_protocol_advantage_cell(m, ev, {**base, "protocol": "authors", "include_absorbing": inc})
+        for inc in (True, False)
+    }
+    for r in res.values():
+        assert len(r["max_advantage_all_states"]) == m.n_states
+        assert {"greedy_advantage", "advantage_as_reward", "shifted_advantage_as_reward"} <= set(r)
+    assert res[False]["fraction_pairs_with_absorbing"] == 0.0
+    t = per_state_max_test([res[True]], [res[False]])
+    assert t["n_states"] == m.n_states and 0.0 <= t["pvalue"] <= 1.0
+    cell = {**base, "protocol": "authors", "reward": "optimal_advantage", "run": 0, "advantage": None}
+    s1 = run_protocol_shaping_cell(m, ev, cell)
+    assert len(s1["timesteps"]) == 81 and s1["x_unit"] == "episodes"
+    assert s1 == {**run_protocol_shaping_cell(m, ev, cell), "q_seconds": s1["q_seconds"]}
