@@ -82,6 +82,8 @@ class Args:
     """A small version for tests: 3 MDPs, 300 pairs, 100 learner steps, 5 % of the Q budget."""
     progress: bool = True
     """Show a progress bar."""
+    learner_grid: tuple[str, ...] = tuple(LEARNER_GRID)
+    """With --validate-learner: the grid entries to run (the first is the reference of the tests)."""
     validate_learner: bool = False
     """Instead of the ablation: run our protocol's Fig.-9 "with" cells over the Â* learner grid
     (learning rate × steps × best-loss/last iterate) on the MDPs given (use seeds disjoint from every
@@ -221,7 +223,10 @@ def _validate(args: Args, config: dict[str, Any]) -> int:
     specs_n = config["resolved"]["n_mdps"]
     specs = mdp_specs(specs_n, args.seed, args.mdps, args.mdp_limit)
     sizes = config["resolved"]["sizes"]
-    grid = dict(LEARNER_GRID)
+    bad = [g for g in args.learner_grid if g not in LEARNER_GRID]
+    if bad or not args.learner_grid:
+        raise ValueError(f"--learner-grid: expected names among {', '.join(LEARNER_GRID)}, got {bad or []}")
+    grid = {k: LEARNER_GRID[k] for k in args.learner_grid}
     if args.quick:
         grid = {k: replace(v, n_steps=min(v.n_steps, 100)) for k, v in grid.items() if v.n_steps == 1000}
     per = validation_cells(specs, sizes, args.labels, grid, seed=args.seed, gamma=args.gamma)
