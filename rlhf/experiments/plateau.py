@@ -1,0 +1,112 @@
+"""Why a regret-model r̂ is not near-optimal (thesis Fig. 7): optimisation, ties, or Π coverage.
+
+For one failing cell of the Fig.-7 sweep (an r̂ = φᵀŵ learned with the regret model whose planned
+policy has scaled return ≤ 0.9), :func:`diagnose_regret_fit` measures
+
+* **optimisation**: the training loss the learner stopped at against the best loss the *same model*
+  reaches along the ray ``c · w_true`` (c from :data:`RAY_SCALES`). If the true reward direction
+  fits the labels better than the learned weights, the optimiser failed to find a point the model has.
+* **ties**: how many start states the max-entropy policy of ``Q*_{r̂}`` splits over tied actions, and
+  whether a single tie-breaking choice (the first optimal action) would have been near-optimal.
+* **Π coverage** (successor-feature regret only): ``Ṽ*(s) = max_{π∈Π} V^π(s)`` under the true
+  reward against ``V*(s)``, as the fraction of the optimal-minus-random return gap it misses
+  (0: Π reaches V* from every start state). Π excludes the true optimal policy by construction, so
+  where this gap is large the model's regret of the true reward is wrong and a wrong ŵ can fit the
+  labels at least as well as the true one.
+
+:func:`classify` turns the measurements into one cause, checked in that order; an exact-regret failure
+that is neither optimisation nor ties is ``"identifiability"`` (the labels do not pin ŵ down).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from rlhf.datasets import PreferenceDataset
+from rlhf.evaluation import PolicyEvaluator
+from rlhf.planning import argmax_policy, max_entropy_optimal_policy, value_iteration
+
+__all__ = ["RAY_SCALES", "Cause", "classify", "coverage_gap", "diagnose_regret_fit", "loss_along_ray"]
+
+RAY_SCALES: tuple[float, ...] = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
+Cause = Literal["near_optimal", "optimisation", "ties", "coverage", "identifiability"]
+
+
+def loss_along_ray(learner: Any, dataset: PreferenceDataset, w: NDArray[np.float64]) -> tuple[float, float]:
+    """``(best scale c, its loss)`` of the learner's model at ``c · w`` over :data:`RAY_SCALES`.
+
+    ``learner`` is a linear-feature regret learner (its ``reward_score.weights`` is set, then restored).
+    """
+    param = learner.reward_score.weights
+    saved = param.detach().clone()
+    best = (float("nan"), float("inf"))
+    try:
+        for c in RAY_SCALES:
+            with torch.no_grad():
+                param.copy_(torch.as_tensor(c * np.asarray(w, dtype=np.float64), dtype=param.dtype))
+            loss = float(learner.loss(dataset))
+            if loss < best[1]:
+                best = (c, loss)
+    finally:
+        with torch.no_grad():
+            param.copy_(saved)
+    return best
+
+
+def coverage_gap(evaluator: PolicyEvaluator, policies: NDArray[np.float64]) -> float:
+    """``(J* − Σ_s D0(s) max_{π∈Π} V^π(s)) / (J* − J_random)`` under the true reward (0 = covered)."""
+    starts = evaluator.initial_state_dist > 0
+    best = np.full(int(starts.sum()), -np.inf)
+    for pi in np.asarray(policies, dtype=np.float64):
+        best = np.maximum(best, evaluator.values(pi)[starts])
+    d0 = evaluator.initial_state_dist[starts]
+    covered = float(best @ d0 / d0.sum())
+    span = evaluator.optimal_return - evaluator.random_return
+    return float((evaluator.optimal_return - covered) / span) if span > 0 else 0.0
+
+
+def diagnose_regret_fit(
+    learner: Any,
+    dataset: PreferenceDataset,
+    evaluator: PolicyEvaluator,
+    true_weights: NDArray[np.float64],
+    reward_matrix: NDArray[np.float64],
+    policies: NDArray[np.float64] | None,
+) -> dict[str, Any]:
+    """Measurements of one learned r̂ (``reward_matrix``, from ``learner`` trained on ``dataset``).
+
+    Args:
+        policies: ``(P, S, A)`` the successor-feature learner's Π (``None`` for exact regret).
+    """
+    final_loss = float(learner.loss(dataset))
+    scale, ray_loss = loss_along_ray(learner, dataset, true_weights)
+    q = value_iteration(
+        evaluator.transition, reward_matrix, evaluator.terminal_mask, evaluator.gamma
+    ).q_values
+    pi = max_entropy_optimal_policy(q, evaluator.tie_tol)
+    starts = evaluator.initial_state_dist > 0
+    tied = int(np.count_nonzero((pi[starts] > 0).sum(axis=1) > 1))
+    return {
+        "scaled_return": float(evaluator.scaled_return(pi)),
+        "final_loss": final_loss,
+        "true_ray_loss": ray_loss,
+        "true_ray_scale": scale,
+        "tied_start_states": tied,
+        "first_action_scaled_return": float(evaluator.scaled_return(argmax_policy(q))),
+        "coverage_gap": None if policies is None else coverage_gap(evaluator, policies),
+    }
+
+
+def classify(d: dict[str, Any], tol: float = 0.005, threshold: float = 0.9) -> Cause:
+    """One cause per :func:`diagnose_regret_fit` result (see the module docstring)."""
+    if d["scaled_return"] > threshold:
+        return "near_optimal"
+    if d["final_loss"] > d["true_ray_loss"] + tol:
+        return "optimisation"
+    if d["tied_start_states"] > 0 and d["first_action_scaled_return"] > threshold:
+        return "ties"
+    return "coverage" if d["coverage_gap"] is not None else "identifiability"
