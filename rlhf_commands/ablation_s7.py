@@ -32,10 +32,8 @@ from rlhf.experiments.ablation_s7 import (
     with_table,
 )
 from rlhf.experiments.runner import cell_key, run_cells, run_folder
-from rlhf.io import write_json
-from rlhf_commands._advantage_cells import fmt_p, mdp_specs, write_text
-from rlhf_commands._mdps import build_mdp, evaluator_for
-from rlhf_commands._run import pick
+from rlhf.io import atomic_open, write_json
+from rlhf_commands._mdps import build_mdp, evaluator_for, folder_specs, generator_specs
 
 STEP_NAMES: tuple[str, ...] = tuple(s.name for s in ABLATION_STEPS)
 QUICK = {"n_mdps": 3, "sizes": (300,), "n_steps": 100, "budget_scale": 0.05, "pairs_scale": 0.01}
@@ -88,6 +86,24 @@ class Args:
     """Instead of the ablation: run our protocol's Fig.-9 "with" cells over the Â* learner grid
     (learning rate × steps × best-loss/last iterate) on the MDPs given (use seeds disjoint from every
     reported experiment, e.g. --seed 10000 --n-mdps 30) and write validation.json / validation.md."""
+
+
+def pick(value: Any, quick: bool, *, default: Any, quick_default: Any) -> Any:
+    """A flag's value, else its --quick default, else its default."""
+    return value if value is not None else (quick_default if quick else default)
+
+
+def mdp_specs(n_mdps: int, seed: int, mdps: Path | None, limit: int | None) -> list[dict[str, Any]]:
+    return folder_specs(mdps, limit) if mdps is not None else generator_specs(n_mdps, seed)
+
+
+def fmt_p(p: float) -> str:
+    return f"{p:.2g}" if p >= 1e-3 else f"{p:.1e}"
+
+
+def write_text(path: Path, text: str) -> None:
+    with atomic_open(path, "w") as f:
+        f.write(text)
 
 
 def run_cell(cell: Mapping[str, Any]) -> dict[str, Any]:
