@@ -30,7 +30,15 @@ from rlhf.datasets import PreferenceDataset
 from rlhf.evaluation import PolicyEvaluator
 from rlhf.planning import argmax_policy, max_entropy_optimal_policy, value_iteration
 
-__all__ = ["RAY_SCALES", "Cause", "classify", "coverage_gap", "diagnose_regret_fit", "loss_along_ray"]
+__all__ = [
+    "RAY_SCALES",
+    "Cause",
+    "classify",
+    "coverage_gap",
+    "diagnose_learned_weights",
+    "diagnose_regret_fit",
+    "loss_along_ray",
+]
 
 RAY_SCALES: tuple[float, ...] = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
 Cause = Literal["near_optimal", "optimisation", "ties", "coverage", "identifiability"]
@@ -110,3 +118,33 @@ def classify(d: dict[str, Any], tol: float = 0.005, threshold: float = 0.9) -> C
     if d["tied_start_states"] > 0 and d["first_action_scaled_return"] > threshold:
         return "ties"
     return "coverage" if d["coverage_gap"] is not None else "identifiability"
+
+
+def diagnose_learned_weights(
+    mdp: Any,
+    dataset: PreferenceDataset,
+    evaluator: PolicyEvaluator,
+    weights: NDArray[np.float64],
+    *,
+    method: Literal["successor_features", "exact"],
+    policy_set: Any = None,
+    gamma: float = 0.999,
+) -> dict[str, Any]:
+    """:func:`diagnose_regret_fit` of a stored fit: the regret learner is rebuilt at ``weights``
+    (the learned ŵ a sweep cell records), so nothing is retrained."""
+    from rlhf.learners import ExactRegretLearner, RegretLearner
+
+    w = np.asarray(weights, dtype=np.float64)
+    common: dict[str, Any] = {"features": "reward", "init_params": w, "device": "cpu", "gamma": gamma}
+    learner: Any
+    if method == "exact":
+        learner = ExactRegretLearner(mdp, **common)
+        policies = None
+    else:
+        learner = RegretLearner(mdp, policy_set=policy_set, **common)
+        policies = np.asarray(learner.policy_set.policies)
+    reward = np.asarray(learner.reward_matrix, dtype=np.float64)
+    true_w = np.asarray(mdp.reward_weights, dtype=np.float64)
+    d = diagnose_regret_fit(learner, dataset, evaluator, true_w, reward, policies)
+    d["cause"] = classify(d)
+    return d

@@ -55,3 +55,18 @@ def test_diagnose_exact_regret_fit_and_ray_restores_weights(mdps):
     d = diagnose_regret_fit(learner, data, ev, np.asarray(m.reward_weights), learner.reward_matrix, None)
     assert d["coverage_gap"] is None and d["final_loss"] == pytest.approx(float(learner.loss(data)))
     assert classify(d) in ("near_optimal", "optimisation", "ties", "identifiability")
+
+
+def test_diagnose_learned_weights_rebuilds_the_fit(mdps):
+    from rlhf.experiments.plateau import diagnose_learned_weights
+
+    m = mdps.grid_mdp()
+    ev = PolicyEvaluator.from_mdp(m)
+    data = make_synthetic_dataset(m, 200, np.random.default_rng(1))
+    w = np.asarray(m.reward_weights)
+    d = diagnose_learned_weights(m, data, ev, w, method="exact")
+    # At the true weights the policy is optimal and the ray contains the fit itself (c = 1).
+    assert d["cause"] == "near_optimal" and d["true_ray_loss"] <= d["final_loss"] + 1e-12
+    d2 = diagnose_learned_weights(m, data, ev, -w, method="successor_features")
+    assert d2["scaled_return"] < 0.9 and d2["cause"] == "optimisation"
+    assert 0.0 <= d2["coverage_gap"] <= 1.0
