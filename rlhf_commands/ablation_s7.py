@@ -31,9 +31,10 @@ from rlhf.experiments.ablation_s7 import (
     validation_cells,
     with_table,
 )
+from rlhf.experiments.domain import build_mdp, evaluator_for
 from rlhf.experiments.runner import cell_key, run_cells, run_folder
 from rlhf.io import atomic_open, write_json
-from rlhf_commands._mdps import build_mdp, evaluator_for, folder_specs, generator_specs
+from rlhf_commands._mdps import DELIVERY, folder_specs, generator_specs
 
 STEP_NAMES: tuple[str, ...] = tuple(s.name for s in ABLATION_STEPS)
 QUICK = {"n_mdps": 3, "sizes": (300,), "n_steps": 100, "budget_scale": 0.05, "pairs_scale": 0.01}
@@ -108,8 +109,8 @@ def write_text(path: Path, text: str) -> None:
 
 def run_cell(cell: Mapping[str, Any]) -> dict[str, Any]:
     """One Fig.-9 or Fig.-10 cell on its MDP (built here; the science is in rlhf.experiments.ablation_s7)."""
-    mdp = build_mdp(cell["mdp"])
-    evaluator = evaluator_for(cell["mdp"], float(cell["gamma"]))
+    mdp = build_mdp(DELIVERY, cell["mdp"])
+    evaluator = evaluator_for(DELIVERY, cell["mdp"], float(cell["gamma"]))
     if cell["experiment"] == "ablation-s7-table":
         return run_table_cell(mdp, cell)
     if cell["experiment"] == "ablation-s7-fig9":
