@@ -14,8 +14,8 @@ from rlhf.experiments.advantage_cells import (
     AdvantageLearnerSettings,
     AdvantageSettings,
     advantage_cells,
-    run_advantage_cell,
 )
+from rlhf.experiments.protocol_cells import run_advantage_cell_any, with_protocol
 from rlhf.experiments.runner import run_folder
 from rlhf.io import write_json
 from rlhf_commands._flags import (
@@ -41,7 +41,7 @@ USE_LABELS: dict[str, str] = {
     "shifted_advantage_as_reward": "greedy Q*_{r=shifted Â*}",
 }
 
-ADVANTAGE_CELL = functools.partial(run_advantage_cell, domain=DELIVERY)
+ADVANTAGE_CELL = functools.partial(run_advantage_cell_any, domain=DELIVERY)
 """The advantage cell function on the delivery domain (picklable, for the runner's workers)."""
 
 
@@ -60,6 +60,11 @@ class DatasetFlags:
     """Adam step size of the Â* learner (default: AdvantageLearner's for a table, currently 0.05)."""
     device: str = "auto"
     """Torch device of the learner: auto (CUDA if available), cpu or cuda."""
+    protocol: Literal["project", "authors"] = "project"
+    """project: ours; authors: the authors' (rlhf.experiments.protocols.AUTHORS: the without arm drops
+    and resamples every pair with a terminal s_t or s_{t+1}, Adam lr 2 × 1000 steps, last iterate,
+    seeded U(±1/√(S·A)) init, labels rounded to 2 dp, exact-tie greedy policies, near-optimal ≥ 0.9;
+    --learning-rate is then unused, --n-steps still applies)."""
 
 
 @dataclass
@@ -98,12 +103,13 @@ def resolve_advantage_run(
             device=args.device,
         )
     specs = mdp_specs(args, args.quick, default_n_mdps=DEFAULT_N_MDPS, quick_n_mdps=quick_n_mdps)
-    cells = advantage_cells(settings, specs, arms)
+    cells = [with_protocol(c, args.protocol, n_steps=n_steps) for c in advantage_cells(settings, specs, arms)]
     resolved = {
         "n_mdps": len(specs),
         "sizes": list(settings.sizes),
         "labels": list(settings.labels),
         "n_steps": n_steps,
+        "protocol": args.protocol,
     }
     return specs, cells, default_out(args, experiment), run_config(experiment, args, resolved, specs)
 

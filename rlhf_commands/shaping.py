@@ -35,10 +35,10 @@ from typing import Any, Literal
 import numpy as np
 
 from rlhf.experiments.advantage_cells import AdvantageLearnerSettings
+from rlhf.experiments.protocol_cells import run_shaping_cell_any, with_protocol
 from rlhf.experiments.shaping import (
     Reward,
     ShapingSettings,
-    run_shaping_cell,
     shaping_cells,
     shaping_compute_seconds,
     summarize_shaping,
@@ -63,7 +63,7 @@ REWARD_LABELS: dict[str, str] = {
     "learned_advantage": "Â*_r (learned) as reward",
     "shifted_learned_advantage": "shifted Â*_r as reward",
 }
-SHAPING_CELL = functools.partial(run_shaping_cell, domain=DELIVERY)
+SHAPING_CELL = functools.partial(run_shaping_cell_any, domain=DELIVERY)
 """The shaping cell function on the delivery domain (picklable, for the runner's workers)."""
 QUICK = {"n_mdps": 3, "total_timesteps": 4000, "eval_freq": 200, "size": 1000, "n_steps": 200}
 DEFAULTS = {"total_timesteps": 100_000, "eval_freq": 1000, "size": 10_000}
@@ -97,6 +97,11 @@ class _ShapingFlags:
     """Adam step size of the Â* learner (default: AdvantageLearner's)."""
     device: str = "auto"
     """Torch device of the Â* learner."""
+    protocol: Literal["project", "authors"] = "project"
+    """project: ours (QLearning with random tie-breaking, a budget of env steps, Â* from --size pairs);
+    authors: the authors' (rlhf.experiments.protocols.AUTHORS: first-index argmax, 1601 episodes
+    scored after 0, 20, …, 1600, exact-tie evaluation, their Â* learner, Â* from 100000 pairs unless
+    --size; the Q-learning flags above are then unused)."""
 
 
 @dataclass
@@ -142,7 +147,12 @@ def _resolve(args: Args) -> tuple[list[dict[str, Any]], list[dict[str, Any]], Pa
             device=args.device,
         )
     specs = mdp_specs(args, q, default_n_mdps=DEFAULT_N_MDPS, quick_n_mdps=QUICK["n_mdps"])
-    cells = shaping_cells(settings, specs)
+    cells = [
+        with_protocol(
+            c, args.protocol, n_steps=n_steps, advantage_size=args.size or (QUICK["size"] if q else None)
+        )
+        for c in shaping_cells(settings, specs)
+    ]
     resolved = {
         "n_mdps": len(specs),
         "total_timesteps": total,
@@ -150,6 +160,7 @@ def _resolve(args: Args) -> tuple[list[dict[str, Any]], list[dict[str, Any]], Pa
         "size": size,
         "advantage_n_steps": n_steps,
         "rewards": list(settings.rewards),
+        "protocol": args.protocol,
     }
     return specs, cells, default_out(args, "shaping"), run_config("shaping", args, resolved, specs)
 

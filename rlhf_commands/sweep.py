@@ -61,6 +61,9 @@ class _SweepFlags:
     method: Literal["successor_features", "exact"] = "successor_features"
     """How the regret model gets V*/Q* of r̂: successor features over a policy set (Eq. 7, the
     thesis' method) or exact planning."""
+    diagnose: bool = False
+    """Also explain every regret-model r̂ that is not near-optimal: optimisation (its loss above the
+    best loss along c·w_true), ties, or Π coverage (rlhf.experiments.plateau); writes diagnosis.json."""
     finished_only: bool = False
     """Compute nothing: summarise the MDPs whose cells are all finished in --out (e.g. while a sweep
     is still running, or after stopping one)."""
@@ -264,5 +267,16 @@ def _run(
     plot_fig7(summary, out / "fig7.png", f"{len(specs)} random delivery MDPs, r̂ features: {args.features}")
     write_text(out / "summary.txt", format_summary(summary, header))
     print(format_summary(summary, header), end="")
+    if args.diagnose:
+        from rlhf.experiments.plateau import diagnose_sweep
+
+        diag = diagnose_sweep(cells, results, DELIVERY)
+        write_json(out / "diagnosis.json", diag)
+        print(
+            f"regret r̂ not near-optimal: {diag['n_failing']} of {diag['n_cells']} cells; causes "
+            + ", ".join(
+                f"{k} {v} ({len(diag['mdps_by_cause'][k])} MDPs)" for k, v in sorted(diag["causes"].items())
+            )
+        )
     print(f"wrote {out / 'results.json'}, {out / 'fig7.png'}, {out / 'summary.txt'}")
     return 0

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from rlhf.experiments.protocol_cells import per_state_max_test
 from rlhf.experiments.stats import summarize_scaled_returns, wilcoxon_paired
 
 __all__ = ["ABSORBING_ARMS", "ABSORBING_USES", "group_arms", "max_advantage_summary", "summarize_absorbing"]
@@ -87,6 +88,13 @@ def summarize_absorbing(
             # Per MDP mean |max_a Â*|: x = with, y = without; a negative mean difference = closer to 0 with.
             "max_advantage_mean_abs": wilcoxon_paired(w["max_abs"], wo["max_abs"]).as_dict(),
         }
+        rows_w = [arms["with_absorbing"][n] for n in mdp_names]
+        rows_wo = [arms["without_absorbing"][n] for n in mdp_names]
+        if all("max_advantage_all_states" in r for r in (*rows_w, *rows_wo)):
+            # The authors' Fig.-8 statistic (protocol cells record max_a Â* on every state).
+            entry["wilcoxon_with_vs_without"]["max_abs_per_state_all_states"] = per_state_max_test(
+                rows_w, rows_wo
+            )
         out_groups.append(entry)
         p = pooled.setdefault(labels, {})
         for arm, vals in per_arm.items():

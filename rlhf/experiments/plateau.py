@@ -20,6 +20,7 @@ that is neither optimisation nor ties is ``"identifiability"`` (the labels do no
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
 import numpy as np
@@ -37,6 +38,7 @@ __all__ = [
     "coverage_gap",
     "diagnose_learned_weights",
     "diagnose_regret_fit",
+    "diagnose_sweep",
     "loss_along_ray",
 ]
 
@@ -148,3 +150,65 @@ def diagnose_learned_weights(
     d = diagnose_regret_fit(learner, dataset, evaluator, true_w, reward, policies)
     d["cause"] = classify(d)
     return d
+
+
+def diagnose_sweep(
+    cells: Sequence[Mapping[str, Any]], results: Sequence[Mapping[str, Any]], domain: Any
+) -> dict[str, Any]:
+    """Diagnose every regret-model cell of a Fig.-7 sweep whose r̂ is not near-optimal.
+
+    The dataset is redrawn from the cell's seed (:func:`rlhf.experiments.seeds.dataset_seed`), Π is the
+    sweep's (:func:`rlhf.experiments.domain.policy_set_for`), ŵ the recorded weights.
+
+    Returns:
+        ``{"n_cells", "n_failing", "causes": {cause: count}, "mdps_by_cause": {cause: [names]},
+        "failing": [per-cell diagnosis]}``.
+    """
+    from rlhf.experiments.domain import build_mdp, evaluator_for, policy_set_for
+    from rlhf.experiments.seeds import dataset_seed
+    from rlhf.labelers import make_synthetic_dataset
+
+    failing: list[dict[str, Any]] = []
+    n = 0
+    for cell, res in zip(cells, results):
+        if cell.get("model") != "regret" or cell.get("features") != "reward":
+            continue
+        n += 1
+        if float(res["scaled_return"]) > 0.9:
+            continue
+        spec, gamma = cell["mdp"], float(cell["gamma"])
+        mdp = build_mdp(domain, spec)
+        rng = np.random.default_rng(dataset_seed(spec, cell["size"], cell["labels"], cell["seed"]))
+        data = make_synthetic_dataset(
+            mdp, int(cell["size"]), rng, label_model="regret", noise=cell["labels"], gamma=gamma
+        )
+        method: Literal["successor_features", "exact"] = (
+            "exact" if cell["method"] == "exact" else "successor_features"
+        )
+        ps = policy_set_for(domain, spec, gamma) if method == "successor_features" else None
+        d = diagnose_learned_weights(
+            mdp,
+            data,
+            evaluator_for(domain, spec, gamma),
+            np.asarray(res["weights"]),
+            method=method,
+            policy_set=ps,
+            gamma=gamma,
+        )
+        failing.append(
+            {"mdp": spec.get("name"), "size": cell["size"], "labels": cell["labels"], "method": method, **d}
+        )
+    causes: dict[str, int] = {}
+    mdps: dict[str, list[str]] = {}
+    for f in failing:
+        causes[f["cause"]] = causes.get(f["cause"], 0) + 1
+        names = mdps.setdefault(f["cause"], [])
+        if f["mdp"] not in names:
+            names.append(f["mdp"])
+    return {
+        "n_cells": n,
+        "n_failing": len(failing),
+        "causes": causes,
+        "mdps_by_cause": mdps,
+        "failing": failing,
+    }

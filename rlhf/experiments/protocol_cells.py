@@ -21,8 +21,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rlhf.evaluation import PolicyEvaluator
+from rlhf.experiments.domain import EnvironmentDomain, ExperimentDomain, build_mdp, evaluator_for
 from rlhf.experiments.protocol_qlearning import q_learning_curve
-from rlhf.experiments.protocols import Protocol, learn_advantage, make_protocol_dataset, protocol_by_name
+from rlhf.experiments.protocols import (
+    LearnerSettings,
+    Protocol,
+    QLearningSettings,
+    learn_advantage,
+    make_protocol_dataset,
+    protocol_by_name,
+)
 from rlhf.experiments.runner import cell_key
 from rlhf.experiments.stats import wilcoxon_paired
 from rlhf.planning import max_entropy_optimal_policy
@@ -30,11 +38,53 @@ from rlhf.types import MDPArrays, TabularMDP, as_tabular_mdp
 from rlhf.wrappers import shift_advantage
 
 __all__ = [
+    "SHAPING_PROJECT_KEYS",
     "per_state_max_test",
     "protocol_advantage_table",
+    "run_advantage_cell_any",
     "run_protocol_advantage_cell",
     "run_protocol_shaping_cell",
+    "run_shaping_cell_any",
+    "with_protocol",
 ]
+
+SHAPING_PROJECT_KEYS: tuple[str, ...] = (
+    "total_timesteps",
+    "eval_freq",
+    "max_episode_steps",
+    "learning_rate",
+    "exploration_initial_eps",
+)
+"""Q-learning keys of a project ``shaping`` cell that a protocol's :class:`QLearningSettings` replaces."""
+
+
+def with_protocol(
+    cell: Mapping[str, Any], name: str, *, n_steps: int | None = None, advantage_size: int | None = None
+) -> dict[str, Any]:
+    """``cell`` (an advantage or shaping cell of the project's commands) under protocol ``name``.
+
+    ``"project"`` returns the cell unchanged (its key, hence old run folders, stay valid). Another
+    protocol adds ``"protocol"``, replaces the learner settings by the protocol's (``n_steps``
+    overriding its step count) and, for a shaping cell, the Q-learning keys by the protocol's
+    settings and the Â* dataset size by ``advantage_size`` (default the protocol's ``fig10_pairs``).
+    """
+    from dataclasses import asdict, replace
+
+    if name == "project":
+        return dict(cell)
+    p = protocol_by_name(name)
+    learner = asdict(p.learner if n_steps is None else replace(p.learner, n_steps=int(n_steps)))
+    out = {**cell, "protocol": name}
+    if "learner" in cell:
+        out["learner"] = learner
+    if "reward" in cell:
+        for k in SHAPING_PROJECT_KEYS:
+            out.pop(k, None)
+        out["qlearning"] = asdict(replace(p.qlearning, gamma=float(cell["gamma"])))
+        if cell.get("advantage") is not None:
+            size = p.fig10_pairs if advantage_size is None else int(advantage_size)
+            out["advantage"] = {**cell["advantage"], "learner": learner, "size": size}
+    return out
 
 
 def _seed(*parts: Any) -> int:
@@ -55,8 +105,9 @@ def protocol_advantage_table(
     include_absorbing: bool,
     seed: int,
     gamma: float,
+    learner: LearnerSettings | None = None,
 ) -> tuple[NDArray[np.float64], dict[str, Any]]:
-    """Draw ``size`` pairs under ``protocol`` and learn Â* with its learner (seeded by name/size/labels/seed,
+    """Draw ``size`` pairs under ``protocol`` and learn Â* with ``learner`` (default: the protocol's) (seeded by name/size/labels/seed,
     so the with and without arms of one MDP and size share the learner seed)."""
     arrays = as_tabular_mdp(mdp)
     t0 = time.perf_counter()
@@ -113,6 +164,7 @@ def run_protocol_advantage_cell(
         include_absorbing=bool(cell["include_absorbing"]),
         seed=int(cell["seed"]),
         gamma=float(cell["gamma"]),
+        learner=LearnerSettings(**cell["learner"]),
     )
     t0 = time.perf_counter()
     result: dict[str, Any] = _score(evaluator, table, protocol.eval_tie_tol)
@@ -175,12 +227,11 @@ def run_protocol_shaping_cell(
             include_absorbing=True,
             seed=int(cell["seed"]),
             gamma=float(cell["gamma"]),
+            learner=LearnerSettings(**adv["learner"]),
         )
         if kind == "shifted_learned_advantage":
             table = shift_advantage(table)
-    from dataclasses import replace
-
-    settings = replace(protocol.qlearning, gamma=float(cell["gamma"]))
+    settings = QLearningSettings(**cell["qlearning"])
     t0 = time.perf_counter()
     curve = q_learning_curve(
         evaluator.transition,
@@ -205,3 +256,29 @@ def run_protocol_shaping_cell(
         result["reward_max_mean"] = float(table.max(axis=1)[np.asarray(arrays.initial_state_dist) > 0].mean())
     result.update(info)
     return result
+
+
+def run_advantage_cell_any(cell: Mapping[str, Any], domain: ExperimentDomain) -> dict[str, Any]:
+    """:func:`rlhf.experiments.advantage_cells.run_advantage_cell`, or this module's runner for a cell
+    under another protocol (:func:`with_protocol`)."""
+    from rlhf.experiments.advantage_cells import run_advantage_cell
+
+    if "protocol" not in cell:
+        return run_advantage_cell(cell, domain)
+    spec = cell["mdp"]
+    return run_protocol_advantage_cell(
+        build_mdp(domain, spec), evaluator_for(domain, spec, float(cell["gamma"])), cell
+    )
+
+
+def run_shaping_cell_any(cell: Mapping[str, Any], domain: EnvironmentDomain) -> dict[str, Any]:
+    """:func:`rlhf.experiments.shaping.run_shaping_cell`, or :func:`run_protocol_shaping_cell` for a
+    cell under another protocol."""
+    from rlhf.experiments.shaping import run_shaping_cell
+
+    if "protocol" not in cell:
+        return run_shaping_cell(cell, domain)
+    spec = cell["mdp"]
+    return run_protocol_shaping_cell(
+        build_mdp(domain, spec), evaluator_for(domain, spec, float(cell["gamma"])), cell
+    )
