@@ -166,7 +166,8 @@ class Protocol:
 
 
 PROJECT_LEARNER = LearnerSettings(learning_rate=0.05, n_steps=1000, select_best=True, init="zeros")
-"""Our Â* learner (:class:`rlhf.learners.AdvantageLearner`'s defaults at the time of the runs)."""
+"""Our Â* learner as in the reported runs (:class:`rlhf.learners.AdvantageLearner`'s defaults then;
+the default learning rate is 2.0 since the validation of docs/reproduction_advantage.md)."""
 AUTHORS_LEARNER = LearnerSettings(
     learning_rate=2.0, n_steps=1000, select_best=False, init="uniform_fan_in", init_seed=0
 )

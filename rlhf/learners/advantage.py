@@ -30,7 +30,9 @@ class AdvantageLearner(PreferenceLearner[TabularScore]):
     the mistake thesis §7 warns about — is offered only under its own name,
     :meth:`policy_from_advantage_as_reward`.
 
-    Defaults: full-batch Adam, learning rate 0.05, 1000 steps, best-loss selection.
+    Defaults: full-batch Adam, learning rate 2.0, 1000 steps, best-loss selection. The learning rate was
+    chosen by validation on boards 10000–10019, disjoint from every reported experiment
+    (docs/reproduction_advantage.md, "Â* learner defaults"); it was 0.05 before (``learning_rate=0.05``).
 
     Args:
         mdp: any :class:`~rlhf.types.TabularMDP`.
@@ -59,7 +61,7 @@ class AdvantageLearner(PreferenceLearner[TabularScore]):
 
     @classmethod
     def training_defaults(cls, score: ScoreModel | None = None) -> TrainingDefaults:
-        return TrainingDefaults(learning_rate=0.05, n_steps=1000)
+        return TrainingDefaults(learning_rate=2.0, n_steps=1000)
 
     @property
     def advantage_table(self) -> NDArray[np.float64]:
