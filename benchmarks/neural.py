@@ -67,7 +67,7 @@ def exact_comparison(env: gym.Env, n_pairs: int, seed: int, **learner: Any) -> d
     }
 
 
-def throughput(n_pairs: int, epochs: int, batch_sizes: list[int]) -> dict[str, Any]:
+def throughput(n_pairs: int, epochs: int, batch_sizes: list[int], threads_list: list[int]) -> dict[str, Any]:
     """Pair-epochs/s of the partial-return and regret learners (2×64 MLPs, L = 3, no held-out split)."""
     env = gym.make("delivery_env/Delivery-v0", observation="coordinates")
     first, second = collect_pairs(env, None, n_pairs, np.random.default_rng(0), pairing="random")
@@ -75,7 +75,7 @@ def throughput(n_pairs: int, epochs: int, batch_sizes: list[int]) -> dict[str, A
     out: dict[str, Any] = {"n_pairs": len(prefs), "epochs": epochs, "hidden": [64, 64]}
     for cls in (NeuralRewardLearner, NeuralRegretLearner):
         for batch_size in batch_sizes:
-            for threads in (1, 2):
+            for threads in threads_list:
                 learner = cls(
                     env.observation_space,
                     env.action_space,
@@ -85,9 +85,13 @@ def throughput(n_pairs: int, epochs: int, batch_sizes: list[int]) -> dict[str, A
                     validation_fraction=0.0,
                     num_threads=threads,
                     device="cpu",
-                ).learn(prefs)
+                )
+                cpu = time.process_time()
+                learner.learn(prefs)
+                cpu = time.process_time() - cpu
                 key = f"{cls.__name__}_batch{batch_size}_threads{threads}"
-                out[key] = round(learner.pair_epochs_per_second_)
+                out[key] = round(learner.pair_epochs_per_second_)  # per wall second
+                out[key + "_per_cpu_s"] = round(len(prefs) * learner.epochs_done_ / cpu)
     out["peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     return out
 
@@ -102,9 +106,10 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=3e-3)
     parser.add_argument("--epochs", type=int, default=300)
     parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     args = parser.parse_args()
     if args.what == "throughput":
-        _emit({"what": "throughput", **throughput(args.pairs or 20_000, 5, [256, 4096])})
+        _emit({"what": "throughput", **throughput(args.pairs or 20_000, 5, [256, 4096], args.threads)})
         return
     if args.what == "delivery":
         env = gym.make("delivery_env/Delivery-v0", observation="coordinates")
