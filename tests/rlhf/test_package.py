@@ -74,10 +74,6 @@ def test_public_api_is_eager_and_versioned() -> None:
         assert getattr(rlhf, name) is not None, name
 
 
-#: Being split by its owner (issue 9, the experiments helper): the one file still over the bound.
-KNOWN_LONG_MODULES = {"experiments/runner.py"}
-
-
 def test_no_private_torch_or_numpy_calls_and_no_mdp_probing() -> None:
     """Public APIs only: no ``torch._x`` / ``np._x`` names, no ``getattr(mdp, ...)`` probing of MDPs
     (the optional members are declared Protocols in ``rlhf.types``), no private names imported
@@ -92,7 +88,7 @@ def test_no_private_torch_or_numpy_calls_and_no_mdp_probing() -> None:
 def test_no_module_of_rlhf_is_over_600_lines() -> None:
     lines = {str(p.relative_to(RLHF)): len(p.read_text().splitlines()) for p in RLHF.rglob("*.py")}
     long = {name: n for name, n in lines.items() if n > 600}
-    assert set(long) <= KNOWN_LONG_MODULES, long
+    assert not long, long
 
 
 def test_as_tabular_mdp_reads_the_declared_members(mdps) -> None:
@@ -175,9 +171,6 @@ def test_as_tabular_mdp_refuses_bad_mdps(mdps) -> None:
 def test_the_rlhf_tests_do_not_use_the_domain() -> None:
     """``rlhf``'s tests run on the hand-made MDPs and envs of ``tests/rlhf/conftest.py``; what only the
     delivery domain pins down is tested in ``tests/delivery_env``."""
-    # The delivery-grid importer's tests, moving with the importer (issue 9, the experiments helper).
-    known = {"test_human.py"}
     domain = re.compile(r"^\s*(import delivery_env|from delivery_env)|delivery_env[/]", re.MULTILINE)
     for path in sorted(Path(__file__).parent.glob("*.py")):
-        if path.name not in known:
-            assert not domain.search(path.read_text()), path.name
+        assert not domain.search(path.read_text()), path.name
