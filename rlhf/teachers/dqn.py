@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -162,6 +163,8 @@ def train_dqn_oracle(
     hyperparameters: Mapping[str, Any] | None = None,
     n_eval_episodes: int = 20,
     device: str = "auto",
+    checkpoint: str = "best",
+    n_checkpoints: int = 20,
 ) -> DQNAdvantageOracle:
     """Train an SB3 ``DQN`` on the env's true reward once, cache it in ``run_dir``, return the oracle.
 
@@ -182,6 +185,12 @@ def train_dqn_oracle(
             else SB3's defaults); JSON-able.
         n_eval_episodes: evaluation episodes for the reported return (deterministic policy).
         device: torch device of the agent.
+        checkpoint: ``"best"`` (default) keeps the parameters with the best mean greedy return among
+            ``n_checkpoints`` evaluations during training (SB3's ``EvalCallback``, 5 episodes each, on
+            an env seeded ``seed + 2``); ``"last"`` keeps DQN's last iterate, which can collapse (on
+            CartPole-v1 with the zoo budget a last iterate scored 18.4 where the best checkpoint
+            scored 500; see docs/peers.md).
+        n_checkpoints: evaluations during training for ``checkpoint="best"``.
 
     Raises:
         ValueError: ``run_dir`` holds an oracle trained with other settings, or its files are damaged.
@@ -205,7 +214,13 @@ def train_dqn_oracle(
         "total_timesteps": int(default_steps if total_timesteps is None else total_timesteps),
         "hyperparameters": params,
         "n_eval_episodes": int(n_eval_episodes),
+        "checkpoint": checkpoint,
+        "n_checkpoints": int(n_checkpoints),
     }
+    if checkpoint not in ("best", "last"):
+        raise ValueError(f"train_dqn_oracle: checkpoint must be 'best' or 'last', got {checkpoint!r}")
+    if n_checkpoints < 1:
+        raise ValueError(f"train_dqn_oracle: n_checkpoints must be >= 1, got {n_checkpoints}")
     try:
         settings = json.loads(json.dumps(settings, allow_nan=False))
     except (TypeError, ValueError) as e:
@@ -225,7 +240,26 @@ def train_dqn_oracle(
     start = time.perf_counter()
     model = DQN("MlpPolicy", env, seed=settings["seed"], device=device, verbose=0, **params)
     model.set_logger(configure(str(run_dir), ["csv"]))  # not SB3's default temp folder
-    model.learn(total_timesteps=settings["total_timesteps"])
+    best_dir = run_dir / ".best.tmp"
+    callback = None
+    if checkpoint == "best":
+        from stable_baselines3.common.callbacks import EvalCallback
+
+        check_env = make_vec_env(
+            env_id, n_envs=1, seed=settings["seed"] + 2, env_kwargs=settings["env_kwargs"]
+        )
+        callback = EvalCallback(
+            check_env,
+            n_eval_episodes=min(5, settings["n_eval_episodes"]),
+            eval_freq=max(1, settings["total_timesteps"] // n_checkpoints),
+            best_model_save_path=str(best_dir),
+            deterministic=True,
+            verbose=0,
+        )
+    model.learn(total_timesteps=settings["total_timesteps"], callback=callback)
+    if callback is not None and (best_dir / "best_model.zip").exists():
+        model = DQN.load(best_dir / "best_model.zip", env=env, device=device)
+    shutil.rmtree(best_dir, ignore_errors=True)
     train_seconds = time.perf_counter() - start
     eval_env = make_vec_env(env_id, n_envs=1, seed=settings["seed"] + 1, env_kwargs=settings["env_kwargs"])
     returns, _ = evaluate_policy(

@@ -201,7 +201,8 @@ def test_dqn_oracle_cache_round_trips(mdps, tmp_path: Path) -> None:
     config = json.loads((run / "config.json").read_text())
     assert config["settings"]["total_timesteps"] == 400 and config["settings"]["env_kwargs"] == kwargs
     assert oracle.mean_return == config["mean_return"] and (run / "model.zip").exists()
-    assert not list(run.glob(".*.tmp*"))
+    assert not list(run.glob(".*.tmp*"))  # neither the model's temp file nor the checkpoints' folder
+    assert config["settings"]["checkpoint"] == "best"
     env = gym.make(mdps.GRID_ENV_ID, **kwargs)
     obs = env.unwrapped.state_observations()
     adv = oracle.advantages(obs)
@@ -226,6 +227,8 @@ def test_dqn_oracle_cache_round_trips(mdps, tmp_path: Path) -> None:
             hyperparameters=params,
             n_eval_episodes=3,
         )
+    with pytest.raises(ValueError, match="checkpoint must be 'best' or 'last'"):
+        train_dqn_oracle(mdps.GRID_ENV_ID, tmp_path / "other", checkpoint="first")
     # As a regret teacher's oracle: A* of the taken actions, 0 on absorbing transitions.
     first, second = collect_pairs(env, None, 200, np.random.default_rng(0))
     g = oracle.transition_advantages(first)
