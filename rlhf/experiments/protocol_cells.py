@@ -15,6 +15,7 @@ The MDP and its evaluator come from the caller; nothing here imports the deliver
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -164,7 +165,7 @@ def run_protocol_advantage_cell(
         include_absorbing=bool(cell["include_absorbing"]),
         seed=int(cell["seed"]),
         gamma=float(cell["gamma"]),
-        learner=LearnerSettings(**cell["learner"]),
+        learner=LearnerSettings(**cell["learner"]) if "learner" in cell else None,
     )
     t0 = time.perf_counter()
     result: dict[str, Any] = _score(evaluator, table, protocol.eval_tie_tol)
@@ -227,11 +228,15 @@ def run_protocol_shaping_cell(
             include_absorbing=True,
             seed=int(cell["seed"]),
             gamma=float(cell["gamma"]),
-            learner=LearnerSettings(**adv["learner"]),
+            learner=LearnerSettings(**adv["learner"]) if "learner" in adv else None,
         )
         if kind == "shifted_learned_advantage":
             table = shift_advantage(table)
-    settings = QLearningSettings(**cell["qlearning"])
+    settings = (
+        QLearningSettings(**cell["qlearning"])
+        if "qlearning" in cell
+        else replace(protocol.qlearning, gamma=float(cell["gamma"]))
+    )
     t0 = time.perf_counter()
     curve = q_learning_curve(
         evaluator.transition,
