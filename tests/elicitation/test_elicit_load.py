@@ -24,7 +24,7 @@ from elicitation import CHOICES, ServerThread
 
 N_PARTICIPANTS = 50
 N_ANSWERS = 40
-TIMEOUT_S = 20.0
+TIMEOUT_S = 60.0  # a bound on a hang, not a speed check: the suite runs on loaded machines
 SOCKET_TIMEOUT_S = 120.0
 """Bound on one socket wait in the body-limit test: only a hang fails it, not a slow, loaded machine."""
 REPO = Path(__file__).resolve().parents[2]
@@ -265,9 +265,9 @@ def test_acknowledged_answers_survive_kill_9_and_the_study_continues(tmp_path):
         threads = [threading.Thread(target=answer_all, args=(p,), daemon=True) for p in people]
         for t in threads:
             t.start()
-        assert enough.wait(timeout=60), "too few answers before the kill"
+        assert enough.wait(timeout=180), "too few answers before the kill"
         os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
+        proc.wait(timeout=60)
         for t in threads:
             t.join(timeout=30)
     finally:
@@ -296,6 +296,6 @@ def test_acknowledged_answers_survive_kill_9_and_the_study_continues(tmp_path):
                 assert status == 201, body
     finally:
         proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=15)
+        proc.wait(timeout=60)
     stored = rows(db, "SELECT participant_id, pair_id FROM answers")
     assert len(stored) == len(set(stored)) == KILL_PARTICIPANTS * KILL_PAIRS
