@@ -27,26 +27,66 @@ from __future__ import annotations
 
 import sys
 from collections import deque
-from typing import Any, Callable, Protocol, Sequence, runtime_checkable
+from typing import TYPE_CHECKING, Any, Callable, Protocol, Sequence, Union, cast, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.logger import HumanOutputFormat, KVWriter, Logger
 
 from rlhf.evaluation import PolicyEvaluator
 from rlhf.planning import GREEDY_TIE_TOL, greedy_policy, scaled_return
 from rlhf.types import PolicyTable
 
+if TYPE_CHECKING:
+    from stable_baselines3.common.base_class import BaseAlgorithm
+
 __all__ = [
+    "CallbackLike",
     "PolicyEvaluationCallback",
     "QTableAgent",
     "TqdmCallback",
     "TrueRewardCallback",
     "area_above_curve",
+    "as_callback",
     "current_policy_table",
     "folderless_logger",
+    "init_callback",
 ]
+
+#: What every ``learn(..., callback=)`` here takes, as SB3's ``learn`` does: an SB3 callback, a list of
+#: them, a function ``(locals, globals) -> bool`` or nothing.
+CallbackLike = Union[None, BaseCallback, Callable[[dict[str, Any], dict[str, Any]], bool], list[BaseCallback]]
+
+
+def as_callback(callback: CallbackLike) -> BaseCallback | None:
+    """``callback`` as one SB3 callback, not yet bound to a model (``None`` stays ``None``).
+
+    Raises:
+        TypeError: ``callback`` is none of the accepted kinds.
+    """
+    if callback is None or isinstance(callback, BaseCallback):
+        return callback
+    if isinstance(callback, list):
+        return CallbackList(callback)
+    if callable(callback):
+        return ConvertCallback(callback)
+    raise TypeError(
+        f"callback: expected an SB3 BaseCallback, a list or a function, got {type(callback).__name__}"
+    )
+
+
+def init_callback(host: object, callback: CallbackLike) -> BaseCallback | None:
+    """:func:`as_callback`, initialised with ``host`` as its model (``None`` stays ``None``).
+
+    SB3 callbacks read ``num_timesteps``, ``logger`` and ``get_env()`` from their model; the learners,
+    Q-learning and the online loop offer those three, so they host SB3 callbacks as SB3's algorithms do.
+    """
+    cb = as_callback(callback)
+    if cb is None:
+        return None
+    cb.init_callback(cast("BaseAlgorithm", host))  # duck-typed: host has num_timesteps, logger, get_env
+    return cb
 
 
 def folderless_logger(verbose: int = 0) -> Logger:

@@ -41,20 +41,21 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, Protocol, cast, runtime_checkable
+from typing import TYPE_CHECKING, Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import HumanOutputFormat, KVWriter, Logger
 
+from rlhf.callbacks import CallbackLike, init_callback
 from rlhf.io import read_json, read_npz, write_json, write_npz
 from rlhf.queries import PairScorer, QuerySelector, UniformSelector
 from rlhf.rollouts import Pairing, PolicyPredictor, RolloutPreferences, RolloutSegments, collect_pairs
 from rlhf.teachers import Teacher
 
 if TYPE_CHECKING:
-    from stable_baselines3.common.base_class import BaseAlgorithm
+    pass
 
 __all__ = [
     "LOOP_FORMAT_VERSION",
@@ -73,7 +74,7 @@ QuerySchedule = Literal["constant", "hyperbolic"]
 SCHEDULES: tuple[str, ...] = ("constant", "hyperbolic")
 LOOP_FORMAT = "rlhf.online_loop"
 LOOP_FORMAT_VERSION = 1
-LoopCallback = BaseCallback | Callable[[dict[str, Any], dict[str, Any]], bool] | list[BaseCallback] | None
+LoopCallback = CallbackLike
 
 
 # --------------------------------------------------------------------------- protocols
@@ -276,14 +277,7 @@ class OnlineLoop:
         return None
 
     def _init_callback(self, callback: LoopCallback) -> BaseCallback | None:
-        if callback is None:
-            return None
-        if isinstance(callback, list):
-            callback = CallbackList(callback)
-        elif not isinstance(callback, BaseCallback):
-            callback = ConvertCallback(callback)
-        callback.init_callback(cast("BaseAlgorithm", self))  # duck-typed as SB3 does for learners
-        return callback
+        return init_callback(self, callback)
 
     @property
     def curve(self) -> list[tuple[int, float]]:

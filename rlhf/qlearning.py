@@ -37,12 +37,12 @@ from typing import TYPE_CHECKING, Any, cast
 import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.utils import configure_logger
 from stable_baselines3.common.vec_env import VecEnv
 
-from rlhf.callbacks import TqdmCallback, folderless_logger
+from rlhf.callbacks import TqdmCallback, as_callback, folderless_logger
 from rlhf.persistence import atomic_folder, read_arrays, read_config, write_folder
 from rlhf.planning import GREEDY_TIE_TOL, greedy_policy
 from rlhf.policies import TabularPolicy, observation_to_states
@@ -209,15 +209,7 @@ class QLearning:
         self._last_obs = None
 
     def _setup_callback(self, callback: Any, progress_bar: bool, total: int) -> BaseCallback:
-        cb: BaseCallback
-        if isinstance(callback, list):
-            cb = CallbackList(callback)
-        elif callback is None:
-            cb = CallbackList([])
-        elif not isinstance(callback, BaseCallback):
-            cb = ConvertCallback(callback)
-        else:
-            cb = callback
+        cb = as_callback(callback) or CallbackList([])
         if progress_bar:
             cb = CallbackList([cb, TqdmCallback(total=total, desc="Q-learning")])
         # SB3 callbacks read num_timesteps, logger and get_env() from their model: duck-typed here.

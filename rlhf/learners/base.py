@@ -26,14 +26,15 @@ import time
 from abc import abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Generic, Literal, TypeVar, Union, cast
+from typing import TYPE_CHECKING, Any, Generic, Literal, TypeVar, cast
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 
+from rlhf.callbacks import CallbackLike, init_callback
 from rlhf.learners._gradients import analytic_gradient, loss_and_gradients
 from rlhf.learners._second_order import fit_quasi_newton
 from rlhf.learners._training import (
@@ -63,7 +64,7 @@ from rlhf.segments import Segments
 from rlhf.types import MDPArrays, TabularMDP, as_tabular_mdp
 
 if TYPE_CHECKING:
-    from stable_baselines3.common.base_class import BaseAlgorithm
+    pass
 
 __all__ = [
     "LEARNER_FORMAT_VERSION",
@@ -78,7 +79,6 @@ __all__ = [
 
 Features = Literal["reward", "tabular"]
 GradientMode = Literal["auto", "autograd"]
-CallbackLike = Union[None, BaseCallback, Callable[[dict[str, Any], dict[str, Any]], bool], list[BaseCallback]]
 ScoreT = TypeVar("ScoreT", bound=ScoreModel)
 
 LEARNER_FORMAT_VERSION = 2
@@ -271,19 +271,7 @@ class PreferenceLearner(Generic[ScoreT]):
         return None
 
     def _init_callback(self, callback: CallbackLike) -> BaseCallback | None:
-        if callback is None:
-            return None
-        if isinstance(callback, list):
-            callback = CallbackList(callback)
-        elif not isinstance(callback, BaseCallback):
-            if not callable(callback):
-                raise TypeError(
-                    f"callback: expected an SB3 BaseCallback, a list or a function, got {type(callback).__name__}"
-                )
-            callback = ConvertCallback(callback)
-        # SB3 callbacks read num_timesteps, logger and get_env() from their model: duck-typed here.
-        callback.init_callback(cast("BaseAlgorithm", self))
-        return callback
+        return init_callback(self, callback)
 
     # ------------------------------------------------------------------ data
     def _pairs(self, dataset: PreferenceData) -> PairBatch:
