@@ -122,6 +122,10 @@ def main(argv: list[str] | None = None) -> int:
 
         print(str(e) if isinstance(e, RunInterrupted) else "interrupted", file=sys.stderr, flush=True)
         return 128 + int(getattr(e, "signum", 2))
+    except BrokenPipeError:  # the reader went away (`--help | head`): quietly, as a Unix tool does
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # so that the interpreter's final flush does not fail too
+        return 128 + 13
 
 
 def _main(argv: list[str] | None) -> int:

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 import train
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _one_error_line(capsys: pytest.CaptureFixture[str]) -> str:
@@ -48,3 +52,22 @@ def test_every_command_has_help(name: str, capsys: pytest.CaptureFixture[str]) -
         train.main([name, "--help"])
     assert exc.value.code == 0
     assert "--help" in capsys.readouterr().out
+
+
+def test_a_reader_that_goes_away_gives_no_traceback() -> None:
+    """``python train.py online --help | head -1``: the pipe closes before the help is written (here it is
+    closed before the interpreter has started), which must end quietly, not in a BrokenPipeError trace."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen(
+        [sys.executable, str(REPO / "train.py"), "online", "--help"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )
+    assert proc.stdout is not None
+    proc.stdout.close()  # the reader is gone before anything was written
+    _, err = proc.communicate(timeout=120)
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err
