@@ -41,7 +41,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, Protocol, runtime_checkable
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -53,9 +53,6 @@ from rlhf.io import read_json, read_npz, write_json, write_npz
 from rlhf.queries import PairScorer, QuerySelector, UniformSelector
 from rlhf.rollouts import Pairing, PolicyPredictor, RolloutPreferences, RolloutSegments, collect_pairs
 from rlhf.teachers import Teacher
-
-if TYPE_CHECKING:
-    pass
 
 __all__ = [
     "LOOP_FORMAT_VERSION",

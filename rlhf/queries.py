@@ -204,7 +204,37 @@ class UniformSelector:
 
 
 @dataclass(frozen=True)
-class DisagreementSelector:
+class _EnsembleSelector:
+    """The ``n`` pairs scoring highest under :meth:`criterion` of the members' ``(k, N)`` log-odds."""
+
+    model: LogitModel = "fitted"
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        if self.model not in LOGIT_MODELS:
+            raise ValueError(
+                f"{type(self).__name__}: model must be one of {LOGIT_MODELS}, got {self.model!r}"
+            )
+
+    @staticmethod
+    def criterion(logits: NDArray[np.float64]) -> NDArray[np.float64]:
+        raise NotImplementedError
+
+    def select(
+        self,
+        first: RolloutSegments,
+        second: RolloutSegments,
+        n: int,
+        rng: np.random.Generator,
+        scorer: PairScorer | None = None,
+    ) -> NDArray[np.int64]:
+        n = _check_request(first, second, n)
+        logits = _scored_logits(scorer, first, second, self.model, type(self).__name__)
+        return top_n(self.criterion(logits), n, rng)
+
+
+@dataclass(frozen=True)
+class DisagreementSelector(_EnsembleSelector):
     """The pairs with the largest variance of the members' ``P(σ1 ≻ σ2)`` (imitation's ensemble rule).
 
     Args:
@@ -213,26 +243,11 @@ class DisagreementSelector:
 
     model: LogitModel = "fitted"
     name: str = "disagreement"
-
-    def __post_init__(self) -> None:
-        if self.model not in LOGIT_MODELS:
-            raise ValueError(f"DisagreementSelector: model must be one of {LOGIT_MODELS}, got {self.model!r}")
-
-    def select(
-        self,
-        first: RolloutSegments,
-        second: RolloutSegments,
-        n: int,
-        rng: np.random.Generator,
-        scorer: PairScorer | None = None,
-    ) -> NDArray[np.int64]:
-        n = _check_request(first, second, n)
-        logits = _scored_logits(scorer, first, second, self.model, type(self).__name__)
-        return top_n(disagreement(logits), n, rng)
+    criterion = staticmethod(disagreement)
 
 
 @dataclass(frozen=True)
-class MutualInformationSelector:
+class MutualInformationSelector(_EnsembleSelector):
     """The pairs with the largest mutual information between label and member (BALD).
 
     With ``model="regret"`` (default) this is the regret-aware selector: the information is computed
@@ -241,24 +256,7 @@ class MutualInformationSelector:
 
     model: LogitModel = "regret"
     name: str = "regret_aware"
-
-    def __post_init__(self) -> None:
-        if self.model not in LOGIT_MODELS:
-            raise ValueError(
-                f"MutualInformationSelector: model must be one of {LOGIT_MODELS}, got {self.model!r}"
-            )
-
-    def select(
-        self,
-        first: RolloutSegments,
-        second: RolloutSegments,
-        n: int,
-        rng: np.random.Generator,
-        scorer: PairScorer | None = None,
-    ) -> NDArray[np.int64]:
-        n = _check_request(first, second, n)
-        logits = _scored_logits(scorer, first, second, self.model, type(self).__name__)
-        return top_n(mutual_information(logits), n, rng)
+    criterion = staticmethod(mutual_information)
 
 
 SELECTORS: tuple[str, ...] = ("uniform", "disagreement", "regret_aware", "mutual_information")

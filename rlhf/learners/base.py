@@ -26,7 +26,7 @@ import time
 from abc import abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Generic, Literal, TypeVar, cast
+from typing import Any, Generic, Literal, TypeVar, cast
 
 import numpy as np
 import torch
@@ -62,9 +62,6 @@ from rlhf.models import (
 from rlhf.persistence import atomic_folder, read_config, read_state_dict, write_folder
 from rlhf.segments import Segments
 from rlhf.types import MDPArrays, TabularMDP, as_tabular_mdp
-
-if TYPE_CHECKING:
-    pass
 
 __all__ = [
     "LEARNER_FORMAT_VERSION",
