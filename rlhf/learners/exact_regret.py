@@ -2,20 +2,29 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from rlhf.learners.base import Features, TrainingDefaults
+from rlhf.learners._training import objective
+from rlhf.learners.base import CallbackLike, Features, PreferenceLearner, TrainingDefaults
+from rlhf.learners.partial_return import PartialReturnLearner
+from rlhf.learners.regret import RegretLearner
 from rlhf.learners.reward import RewardLearner
-from rlhf.models import ExactRegret, LinearScore, ScoreModel, TabularScore
+from rlhf.models import ExactRegret, LinearScore, PreferenceData, ScoreModel, TabularScore
 from rlhf.models.regret import TransitionFormat
 from rlhf.planning import DEFAULT_GAMMA
+from rlhf.successor_features import PolicySet
 from rlhf.types import MDPArrays, TabularMDP
 
-__all__ = ["ExactRegretLearner"]
+__all__ = ["DEFAULT_WARM_START_ROUNDS", "WARM_STARTS", "ExactRegretLearner", "WarmStart"]
+
+WarmStart = Literal["none", "linearised"]
+WARM_STARTS: tuple[str, ...] = get_args(WarmStart)
+DEFAULT_WARM_START_ROUNDS = 10
+"""Cap on the linearised rounds from one start (they stop earlier when the planned policy repeats)."""
 
 
 class ExactRegretLearner(RewardLearner[ExactRegret]):
@@ -28,7 +37,20 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
     Needs γ < 1.
 
     Defaults: full-batch Adam, learning rate 0.5 with a 50-step linear warm-up, 500 steps, best-loss
-    selection.
+    selection, the ``"linearised"`` warm start for a linear r̂.
+
+    **Warm start** (``warm_start="linearised"``, linear r̂ only). The loss is not convex in w: V*_w is
+    a maximum over policies, and gradient descent from zeros can stop in a basin whose optimal policy
+    loops (docs/reproduction.md, Fig. 7). Before each :meth:`learn`, from each of two starts — the
+    current w (zeros, ``init_params`` or the previous fit) and the partial-return fit of the same pairs
+    (:class:`~rlhf.learners.PartialReturnLearner`, a convex problem) — it alternates: plan the optimal
+    policy π_k of r̂_{w_k} exactly, then fit w_{k+1} with V̂ = V^{π_k} = ψ^{π_k}·w held linear (the
+    successor-feature model with Π = {π_k}: a convex logistic regression, started at w_k), until π_k
+    repeats or after ``warm_start_rounds`` rounds. V^{π_k}·w is the envelope-theorem linearisation of
+    V*_w at w_k, so a fixed point is a stationary point of the exact loss. The iterate (or start) with
+    the lowest exact training loss is where the Adam fit begins (its loss: ``warm_start_loss_``).
+    ``"none"`` fits from the current w as before. The default was chosen on generated boards with
+    seeds 1000–1019, disjoint from every reported experiment (docs/reproduction.md, Fig. 7).
 
     Args:
         mdp: any :class:`~rlhf.types.TabularMDP`.
@@ -38,6 +60,9 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
         model: an :class:`~rlhf.models.ExactRegret` to fit instead (the arguments above are then ignored).
         init_std: standard deviation of random initial parameters (seeded); 0 = zeros.
         init_params: initial ``w (K,)`` or table ``(S, A)``.
+        warm_start: ``"linearised"`` or ``"none"`` (see above); ``None``: ``"linearised"`` for a linear
+            r̂ whose parameters are fitted, else ``"none"``.
+        warm_start_rounds: cap on the linearised rounds from each start.
         **kwargs: see :class:`~rlhf.learners.base.PreferenceLearner`.
     """
 
@@ -51,12 +76,18 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
         model: ExactRegret | None = None,
         init_std: float = 0.0,
         init_params: NDArray[np.float64] | None = None,
+        warm_start: WarmStart | None = None,
+        warm_start_rounds: int = DEFAULT_WARM_START_ROUNDS,
         **kwargs: Any,
     ) -> None:
         if not (0.0 <= gamma < 1.0):
             raise ValueError(
                 f"gamma: the exact regret model needs a discount in [0, 1) (policy iteration), got {gamma}"
             )
+        if warm_start is not None and warm_start not in WARM_STARTS:
+            raise ValueError(f"warm_start: expected None, 'linearised' or 'none', got {warm_start!r}")
+        if warm_start_rounds < 1:
+            raise ValueError(f"warm_start_rounds: expected >= 1, got {warm_start_rounds}")
         super().__init__(mdp, **kwargs)
         self.init_std = float(init_std)
         self.transition_format: TransitionFormat = transition_format
@@ -64,6 +95,13 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
             reward = self._build_reward_score(features, init_params, init_std)
             model = ExactRegret(reward, self.arrays, gamma, transition_format)
         self._set_model(model)
+        linear = isinstance(self.model.score.reward, LinearScore) and self.fit_reward
+        if warm_start == "linearised" and not linear:
+            raise ValueError("warm_start='linearised' needs a linear r̂ (features='reward') that is fitted")
+        self.warm_start: WarmStart = warm_start or ("linearised" if linear else "none")
+        self.warm_start_rounds = int(warm_start_rounds)
+        self.warm_start_loss_: float | None = None
+        self.warm_start_source_: str | None = None
 
     @classmethod
     def training_defaults(cls, score: ScoreModel | None = None) -> TrainingDefaults:
@@ -81,6 +119,70 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
     def reward_score(self) -> LinearScore | TabularScore:
         return self.model.score.reward
 
+    def learn(
+        self,
+        dataset: PreferenceData,
+        callback: CallbackLike = None,
+        n_steps: int | None = None,
+        log_interval: int | None = None,
+    ) -> PreferenceLearner[ExactRegret]:
+        """Warm-start w (``warm_start``, see the class), then fit as :meth:`PreferenceLearner.learn`."""
+        if self.warm_start == "linearised":
+            self._linearised_warm_start(dataset)
+        return super().learn(dataset, callback, n_steps, log_interval)
+
+    # ------------------------------------------------------------------ the linearised warm start
+    def _exact_loss(self, pairs: Any, w: NDArray[np.float64]) -> tuple[float, NDArray[np.int64]]:
+        """Set w; the exact training loss there and the optimal actions it planned."""
+        param = self.reward_score.weights
+        with torch.no_grad():
+            param.copy_(torch.as_tensor(w, dtype=param.dtype))
+            loss = float(objective(self.model, pairs, self.weight_decay)[0])
+        acts = self.model.score.optimal_actions
+        assert acts is not None
+        return loss, acts.copy()
+
+    def _fixed_policy_fit(
+        self, dataset: PreferenceData, acts: NDArray[np.int64], w: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """The regret fit with V̂ = ψ^π·w for the deterministic π = ``acts`` (convex in w), from ``w``."""
+        a = self.arrays
+        pi = np.zeros((1, a.n_states, a.n_actions))
+        pi[0, np.arange(a.n_states), acts] = 1.0
+        sub = RegretLearner(
+            a, features="reward", policy_set=PolicySet(pi, gamma=self.gamma), temperature=0.0,
+            gamma=self.gamma, init_params=w, beta=self.beta, weight_decay=self.weight_decay,
+            seed=self.seed, device=self.device, num_threads=self.num_threads,
+        )  # fmt: skip
+        return sub.learn(dataset).weights
+
+    def _partial_return_start(self, dataset: PreferenceData) -> NDArray[np.float64]:
+        pr = PartialReturnLearner(
+            self.arrays, features="reward", beta=self.beta, weight_decay=self.weight_decay,
+            seed=self.seed, device=self.device, num_threads=self.num_threads,
+        )  # fmt: skip
+        return pr.learn(dataset).weights
+
+    def _linearised_warm_start(self, dataset: PreferenceData) -> None:
+        """Leave w at the lowest-exact-loss point of the linearised rounds from both starts."""
+        pairs = self._pairs(dataset)
+        current = self.weights
+        starts = (("current", current), ("partial_return", self._partial_return_start(dataset)))
+        best: tuple[float, NDArray[np.float64], str] | None = None
+        for name, w in starts:
+            seen: set[bytes] = set()
+            for _ in range(self.warm_start_rounds + 1):
+                loss, acts = self._exact_loss(pairs, w)
+                if best is None or loss < best[0]:
+                    best = (loss, w, name)
+                if acts.tobytes() in seen or len(seen) == self.warm_start_rounds:
+                    break
+                seen.add(acts.tobytes())
+                w = self._fixed_policy_fit(dataset, acts, w)
+        assert best is not None
+        self._exact_loss(pairs, best[1])
+        self.warm_start_loss_, self.warm_start_source_ = best[0], best[2]
+
     def values(self) -> NDArray[np.float64]:
         """``(S,)``: V*_r̂ under the current parameters."""
         return self.model.score.values().cpu().numpy()
@@ -97,4 +199,6 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
             "gamma": self.gamma,
             "transition_format": self.transition_format,
             "init_std": self.init_std,
+            "warm_start": self.warm_start,
+            "warm_start_rounds": self.warm_start_rounds,
         }
