@@ -61,6 +61,10 @@ class _SweepFlags:
     method: Literal["successor_features", "exact"] = "successor_features"
     """How the regret model gets V*/Q* of r̂: successor features over a policy set (Eq. 7, the
     thesis' method) or exact planning."""
+    exact_warm_start: Literal["linearised", "none"] | None = None
+    """With --method exact: the learner's warm start (linearised: alternate exact planning and the
+    convex fixed-policy fit from zeros and from the partial-return fit; none: Adam from zeros).
+    Default linearised for --features reward, none for tabular."""
     diagnose: bool = False
     """Also explain every regret-model r̂ that is not near-optimal: optimisation (its loss above the
     best loss along c·w_true), ties, or Π coverage (rlhf.experiments.plateau); writes diagnosis.json."""
@@ -102,6 +106,7 @@ def _settings(args: Args) -> SweepSettings:
             features=args.features,
             method=args.method,
             gamma=args.gamma,
+            exact_warm_start=args.exact_warm_start,
             seed=args.seed,
         )
 

@@ -19,6 +19,7 @@ from rlhf.datasets import PreferenceDataset
 from rlhf.evaluation import PolicyEvaluator
 from rlhf.experiments.stats import NEAR_OPTIMAL_THRESHOLD
 from rlhf.learners import ExactRegretLearner, PartialReturnLearner, RegretLearner
+from rlhf.learners.exact_regret import WARM_STARTS, WarmStart
 from rlhf.successor_features import PolicySet
 from rlhf.types import TabularMDP
 
@@ -52,12 +53,14 @@ class RewardModel:
         method: for regret, ``"successor_features"`` over a policy set Π (Eq. 7, the thesis' method)
             or ``"exact"`` planning.
         gamma: discount of the regret model's values.
+        exact_warm_start: for exact regret, the learner's ``warm_start`` (``None``: its default).
     """
 
     model: Model
     features: Features = "reward"
     method: RegretMethod = "successor_features"
     gamma: float = 0.999
+    exact_warm_start: WarmStart | None = None
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -66,6 +69,10 @@ class RewardModel:
             raise ValueError(f"features: expected 'reward' or 'tabular', got {self.features!r}")
         if self.method not in REGRET_METHODS:
             raise ValueError(f"method: expected 'successor_features' or 'exact', got {self.method!r}")
+        if self.exact_warm_start is not None and self.exact_warm_start not in WARM_STARTS:
+            raise ValueError(
+                f"exact_warm_start: expected one of {WARM_STARTS}, got {self.exact_warm_start!r}"
+            )
 
     @property
     def needs_policy_set(self) -> bool:
@@ -98,7 +105,12 @@ def learn_reward(
         learner = PartialReturnLearner(mdp, features=settings.features, seed=seed, device="cpu")
     elif settings.method == "exact":
         learner = ExactRegretLearner(
-            mdp, features=settings.features, gamma=settings.gamma, seed=seed, device="cpu"
+            mdp,
+            features=settings.features,
+            gamma=settings.gamma,
+            seed=seed,
+            device="cpu",
+            warm_start=settings.exact_warm_start,
         )
     else:
         learner = RegretLearner(
@@ -121,6 +133,10 @@ def learn_reward(
     }
     if isinstance(learner, RegretLearner):
         info["n_policies"] = len(learner.policy_set)
+    if isinstance(learner, ExactRegretLearner):
+        info["warm_start"] = learner.warm_start
+        info["warm_start_loss"] = learner.warm_start_loss_
+        info["warm_start_source"] = learner.warm_start_source_
     if settings.features == "reward":
         info["weights"] = np.asarray(learner.weights, dtype=np.float64).ravel().tolist()
     return np.asarray(learner.reward_matrix, dtype=np.float64), info

@@ -33,6 +33,7 @@ from rlhf.experiments.runner import cell_key, load_finished_cells
 from rlhf.experiments.seeds import dataset_seed, stable_seed
 from rlhf.experiments.stats import summarize_scaled_returns, wilcoxon_paired
 from rlhf.labelers import make_synthetic_dataset
+from rlhf.learners.exact_regret import WARM_STARTS, WarmStart
 
 __all__ = [
     "LABEL_KINDS",
@@ -76,6 +77,8 @@ class SweepSettings:
         method: how the regret model gets V*/Q* of r̂.
         gamma: discount of the labels' V*/A* and of the evaluation, in (0, 1].
         seed: the seed of every dataset draw (with the MDP, size and label kind).
+        exact_warm_start: the exact-regret learner's ``warm_start`` (``None``: ``"linearised"`` for
+            ``features="reward"``, ``"none"`` for tabular); recorded in the exact arm's regret cells.
     """
 
     sizes: tuple[int, ...]
@@ -85,6 +88,7 @@ class SweepSettings:
     method: RegretMethod = "successor_features"
     gamma: float = 0.999
     seed: int = 0
+    exact_warm_start: WarmStart | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "sizes", check_sizes_and_labels(self.sizes, self.labels))
@@ -98,6 +102,24 @@ class SweepSettings:
             raise ValueError(f"method: expected 'successor_features' or 'exact', got {self.method!r}")
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"gamma: expected a discount in (0, 1], got {self.gamma}")
+        if self.exact_warm_start is not None and self.exact_warm_start not in WARM_STARTS:
+            raise ValueError(
+                f"exact_warm_start: expected one of {WARM_STARTS}, got {self.exact_warm_start!r}"
+            )
+
+    @property
+    def resolved_warm_start(self) -> WarmStart:
+        """The exact arm's warm start: the setting, or its default for these features."""
+        if self.exact_warm_start is not None:
+            return self.exact_warm_start
+        return "linearised" if self.features == "reward" else "none"
+
+
+def _exact_arm(settings: SweepSettings, model: str) -> dict[str, Any]:
+    """The exact-regret cells' extra key (other cells keep their keys, so their records are reused)."""
+    if model == "regret" and settings.method == "exact":
+        return {"exact_warm_start": settings.resolved_warm_start}
+    return {}
 
 
 def sweep_cells(settings: SweepSettings, specs: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
@@ -114,6 +136,7 @@ def sweep_cells(settings: SweepSettings, specs: Sequence[Mapping[str, Any]]) -> 
             "method": settings.method,
             "gamma": settings.gamma,
             "seed": settings.seed,
+            **_exact_arm(settings, model),
         }
         for spec in specs
         for size in settings.sizes
@@ -141,7 +164,7 @@ def run_sweep_cell(cell: Mapping[str, Any], domain: ExperimentDomain) -> dict[st
         mdp, int(cell["size"]), rng, label_model="regret", noise=cell["labels"], gamma=gamma
     )
     t1 = time.perf_counter()
-    model = RewardModel(cell["model"], cell["features"], cell["method"], gamma)
+    model = RewardModel(cell["model"], cell["features"], cell["method"], gamma, cell.get("exact_warm_start"))
     policy_set = policy_set_for(domain, spec, gamma) if model.needs_policy_set else None
     t_ps = time.perf_counter()
     reward, info = learn_reward(

@@ -45,8 +45,9 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
     current w (zeros, ``init_params`` or the previous fit) and the partial-return fit of the same pairs
     (:class:`~rlhf.learners.PartialReturnLearner`, a convex problem) — it alternates: plan the optimal
     policy π_k of r̂_{w_k} exactly, then fit w_{k+1} with V̂ = V^{π_k} = ψ^{π_k}·w held linear (the
-    successor-feature model with Π = {π_k}: a convex logistic regression, started at w_k), until π_k
-    repeats or after ``warm_start_rounds`` rounds. V^{π_k}·w is the envelope-theorem linearisation of
+    successor-feature model with Π = {π_k}: convex in w; the learner's default Adam fit, 500 steps, with
+    best-loss selection, started at w_k, which also keeps each round local), until π_k repeats or after
+    ``warm_start_rounds`` rounds. V^{π_k}·w is the envelope-theorem linearisation of
     V*_w at w_k, so a fixed point is a stationary point of the exact loss. The iterate (or start) with
     the lowest exact training loss is where the Adam fit begins (its loss: ``warm_start_loss_``).
     ``"none"`` fits from the current w as before. The default was chosen on generated boards with
