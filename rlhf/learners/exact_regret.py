@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal, get_args
+from typing import Any, Literal, cast, get_args
 
 import numpy as np
 import torch
@@ -13,7 +13,15 @@ from rlhf.learners.base import CallbackLike, Features, PreferenceLearner, Traini
 from rlhf.learners.partial_return import PartialReturnLearner
 from rlhf.learners.regret import RegretLearner
 from rlhf.learners.reward import RewardLearner
-from rlhf.models import ExactRegret, LinearScore, PreferenceData, ScoreModel, TabularScore
+from rlhf.models import (
+    ExactRegret,
+    LinearScore,
+    PairBatch,
+    PreferenceData,
+    PreferenceModel,
+    ScoreModel,
+    TabularScore,
+)
 from rlhf.models.regret import TransitionFormat
 from rlhf.planning import DEFAULT_GAMMA
 from rlhf.successor_features import PolicySet
@@ -133,12 +141,14 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
         return super().learn(dataset, callback, n_steps, log_interval)
 
     # ------------------------------------------------------------------ the linearised warm start
-    def _exact_loss(self, pairs: Any, w: NDArray[np.float64]) -> tuple[float, NDArray[np.int64]]:
+    def _exact_loss(self, pairs: PairBatch, w: NDArray[np.float64]) -> tuple[float, NDArray[np.int64]]:
         """Set w; the exact training loss there and the optimal actions it planned."""
-        param = self.reward_score.weights
+        score = self.reward_score
+        assert isinstance(score, LinearScore)
+        model = cast("PreferenceModel[ScoreModel]", self.model)
         with torch.no_grad():
-            param.copy_(torch.as_tensor(w, dtype=param.dtype))
-            loss = float(objective(self.model, pairs, self.weight_decay)[0])
+            score.weights.copy_(torch.as_tensor(w, dtype=score.weights.dtype))
+            loss = float(objective(model, pairs, self.weight_decay)[0])
         acts = self.model.score.optimal_actions
         assert acts is not None
         return loss, acts.copy()
@@ -155,14 +165,16 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
             gamma=self.gamma, init_params=w, beta=self.beta, weight_decay=self.weight_decay,
             seed=self.seed, device=self.device, num_threads=self.num_threads,
         )  # fmt: skip
-        return sub.learn(dataset).weights
+        sub.learn(dataset)
+        return sub.weights
 
     def _partial_return_start(self, dataset: PreferenceData) -> NDArray[np.float64]:
         pr = PartialReturnLearner(
             self.arrays, features="reward", beta=self.beta, weight_decay=self.weight_decay,
             seed=self.seed, device=self.device, num_threads=self.num_threads,
         )  # fmt: skip
-        return pr.learn(dataset).weights
+        pr.learn(dataset)
+        return pr.weights
 
     def _linearised_warm_start(self, dataset: PreferenceData) -> None:
         """Leave w at the lowest-exact-loss point of the linearised rounds from both starts."""
