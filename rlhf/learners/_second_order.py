@@ -7,10 +7,11 @@ steps. Each iteration evaluates the loss and its gradient once per line-search t
 
 * a :class:`~rlhf.models.LinearScore` under the partial-return model is a logistic regression on the
   feature differences ``ΔΦ``; the pairs are first reduced to **sufficient statistics** — the distinct
-  rows of ``ΔΦ`` with their counts and summed labels — so an evaluation costs ``O(distinct rows)``,
+  rows of ``ΔΦ`` with their counts and mean labels — so an evaluation costs ``O(distinct rows)``,
   not ``O(N)`` (1M pairs of 3-step segments have a few thousand distinct rows);
-* the other models with hand-derived gradients (:mod:`rlhf.learners._gradients`) use them; the rest
-  (e.g. the exact regret model, whose gradient is the envelope theorem's) use autograd.
+* the table and regret models (successor-feature and exact: :mod:`rlhf.learners._gradients`) run on
+  the distinct pairs of distinct segments (:class:`~rlhf.learners._pair_statistics.TablePairs`); the
+  rest use autograd on the pairs.
 
 Noiseless labels are separable: the optimum is then at infinite scale and L-BFGS runs until
 ``n_steps`` iterations (Adam's step budget acts as early stopping there); the option is for noisy
@@ -25,14 +26,14 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.optimize as so
 import torch
-import torch.nn.functional as F
 from numpy.typing import NDArray
 
-from rlhf.learners._gradients import ScoreVJP, analytic_gradient, loss_and_gradients
+from rlhf.learners._gradients import ScoreVJP, TrainingData, analytic_gradient, loss_and_gradients
+from rlhf.learners._pair_statistics import Targets, training_targets
 from rlhf.learners._training import objective
-from rlhf.models import LinearScore, PairBatch, PreferenceModel, ScoreModel, feature_difference
+from rlhf.models import PairBatch, PreferenceModel, ScoreModel
 
-__all__ = ["QuasiNewtonResult", "fit_quasi_newton", "grouped_feature_differences"]
+__all__ = ["QuasiNewtonResult", "fit_quasi_newton"]
 
 Closure = Callable[[], tuple[float, list[torch.Tensor]]]
 
@@ -51,53 +52,9 @@ class QuasiNewtonResult:
     message: str
 
 
-def grouped_feature_differences(
-    pairs: PairBatch,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The distinct rows ``D (U, K)`` of ``ΔΦ = Φ(first) − Φ(second)``, their counts ``c (U,)`` and
-    summed labels ``y (U,)``: the sufficient statistics of a linear partial-return model."""
-    dphi = feature_difference(pairs)
-    arr = np.ascontiguousarray(dphi.detach().cpu().numpy()) + 0.0  # + 0.0: −0.0 and 0.0 are one row
-    keys = arr.view(np.dtype((np.void, arr.dtype.itemsize * arr.shape[1]))).ravel()
-    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
-    rows = torch.as_tensor(arr[first], device=dphi.device)
-    inv = torch.as_tensor(inverse.reshape(-1), device=dphi.device)
-    counts = torch.bincount(inv, minlength=rows.shape[0]).to(dphi.dtype)
-    ysum = torch.zeros(rows.shape[0], dtype=dphi.dtype, device=dphi.device).index_add_(0, inv, pairs.labels)
-    return rows, counts, ysum
-
-
-def _grouped_linear_closure(
-    model: PreferenceModel[ScoreModel], pairs: PairBatch, weight_decay: float, fit_score: bool, fit_beta: bool
-) -> Closure:
-    score = model.score
-    assert isinstance(score, LinearScore)
-    rows, counts, ysum = grouped_feature_differences(pairs)
-    n = float(len(pairs))
-
-    def closure() -> tuple[float, list[torch.Tensor]]:
-        with torch.no_grad():
-            beta = model.scale()
-            z = beta * (rows @ score.weights)
-            # Σ_pairs BCE(z, y) = Σ_rows c·softplus(z) − y_sum·z
-            loss = (torch.dot(counts, F.softplus(z)) - torch.dot(ysum, z)) / n
-            residual = counts * torch.sigmoid(z) - ysum  # Σ over each row's pairs of (σ(z) − y)
-            grads: list[torch.Tensor] = []
-            if weight_decay:
-                loss = loss + 0.5 * weight_decay * (score.weights**2).sum()
-            if fit_score:
-                g = (beta / n) * (residual @ rows)
-                grads.append(g + weight_decay * score.weights if weight_decay else g)
-            if fit_beta:
-                grads.append(torch.dot(residual, z) / n)
-        return float(loss), grads
-
-    return closure
-
-
 def _analytic_closure(
     model: PreferenceModel[ScoreModel],
-    pairs: PairBatch,
+    targets: Targets,
     vjp: ScoreVJP,
     weight_decay: float,
     fit_score: bool,
@@ -108,7 +65,7 @@ def _analytic_closure(
             loss, _, grads = loss_and_gradients(
                 model,
                 vjp,
-                pairs.labels,
+                targets,
                 None,
                 beta=None,
                 weight_decay=weight_decay,
@@ -136,7 +93,7 @@ def _autograd_closure(
 
 def fit_quasi_newton(
     model: PreferenceModel[ScoreModel],
-    pairs: PairBatch,
+    pairs: TrainingData,
     params: Sequence[torch.nn.Parameter],
     analytic: bool,
     *,
@@ -150,22 +107,24 @@ def fit_quasi_newton(
 
     Args:
         model: the preference model (score and β).
-        pairs: all training pairs.
+        pairs: all training pairs, or their sufficient statistics (:mod:`rlhf.learners._pair_statistics`).
         params: the trainable parameters (score first, then ``log β``), in ``model.parameters()`` order.
         analytic: use the score's hand-derived gradient where it has one
-            (:func:`~rlhf.learners._gradients.analytic_gradient`); otherwise autograd.
+            (:func:`~rlhf.learners._gradients.analytic_gradient`); otherwise autograd (pairs only:
+            statistics always use the hand-derived gradient).
         max_iter: cap on the L-BFGS iterations.
         weight_decay: L2 penalty on the score's parameters.
         fit_score, fit_beta: which parameters are trainable.
         gtol: stop when the largest gradient component is below this.
     """
-    vjp = analytic_gradient(model.score, pairs) if analytic and type(model.score) is not LinearScore else None
-    if type(model.score) is LinearScore:
-        closure = _grouped_linear_closure(model, pairs, weight_decay, fit_score, fit_beta)
-    elif vjp is not None:
-        closure = _analytic_closure(model, pairs, vjp, weight_decay, fit_score, fit_beta)
-    else:
+    on_pairs = isinstance(pairs, PairBatch)
+    vjp = analytic_gradient(model.score, pairs) if analytic or not on_pairs else None
+    if vjp is not None:
+        closure = _analytic_closure(model, training_targets(pairs), vjp, weight_decay, fit_score, fit_beta)
+    elif isinstance(pairs, PairBatch):
         closure = _autograd_closure(model, pairs, params, weight_decay)
+    else:
+        raise ValueError(f"{type(model.score).__name__}: no hand-derived gradient for pair statistics")
     shapes = [p.shape for p in params]
     sizes = [p.numel() for p in params]
 

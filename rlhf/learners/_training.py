@@ -20,7 +20,8 @@ import torch.nn.functional as F
 from stable_baselines3.common.logger import HumanOutputFormat, KVWriter, Logger
 from torch.optim.adam import adam as adam_update
 
-from rlhf.learners._gradients import ScoreVJP, loss_and_gradients
+from rlhf.learners._gradients import ScoreVJP, TrainingData, analytic_gradient, loss_and_gradients
+from rlhf.learners._pair_statistics import training_targets
 from rlhf.models import PairBatch, PreferenceModel, ScoreModel
 
 __all__ = [
@@ -29,6 +30,7 @@ __all__ = [
     "BestParameters",
     "Minibatches",
     "OptimizerName",
+    "data_objective",
     "make_optimizer",
     "objective",
     "pair_accuracy",
@@ -73,6 +75,24 @@ def objective(
     if weight_decay:
         loss = loss + 0.5 * weight_decay * sum((p**2).sum() for p in model.score.parameters())
     return loss, logits.detach()
+
+
+def data_objective(
+    model: PreferenceModel[ScoreModel], data: TrainingData, weight_decay: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`objective` on pairs, or on their sufficient statistics through the score's hand-derived
+    forward (no autograd graph; one logit per distinct row)."""
+    if isinstance(data, PairBatch):
+        return objective(model, data, weight_decay)
+    vjp = analytic_gradient(model.score, data)
+    if vjp is None:
+        raise ValueError(f"{type(model.score).__name__}: no hand-derived forward for pair statistics")
+    with torch.no_grad():
+        logits = model.scale() * vjp(None)[0]
+        loss = data.labels.loss(logits)
+        if weight_decay:
+            loss = loss + 0.5 * weight_decay * sum((p**2).sum() for p in model.score.parameters())
+    return loss, logits
 
 
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
@@ -174,7 +194,7 @@ class AnalyticStep:
     def __init__(
         self,
         model: PreferenceModel[ScoreModel],
-        pairs: PairBatch,
+        pairs: TrainingData,
         score_vjp: ScoreVJP,
         params: Sequence[torch.nn.Parameter],
         *,
@@ -184,7 +204,8 @@ class AnalyticStep:
         fit_score: bool,
         fit_beta: bool,
     ) -> None:
-        self.model, self.pairs, self.score_vjp = model, pairs, score_vjp
+        self.model, self.score_vjp = model, score_vjp
+        self.targets = training_targets(pairs)
         self.params: list[torch.Tensor] = list(params)
         self.learning_rate, self.warmup_steps = learning_rate, warmup_steps
         self.weight_decay, self.fit_score, self.fit_beta = weight_decay, fit_score, fit_beta
@@ -200,7 +221,7 @@ class AnalyticStep:
             loss, z, grads = loss_and_gradients(
                 self.model,
                 self.score_vjp,
-                self.pairs.labels,
+                self.targets.subset(rows),
                 rows,
                 beta=self.fixed_beta,
                 weight_decay=self.weight_decay,

@@ -35,7 +35,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 
 from rlhf.callbacks import CallbackLike, init_callback
-from rlhf.learners._gradients import analytic_gradient, loss_and_gradients
+from rlhf.learners._gradients import TrainingData, analytic_gradient, loss_and_gradients
+from rlhf.learners._pair_statistics import pair_statistics, supports_statistics, training_targets
 from rlhf.learners._second_order import fit_quasi_newton
 from rlhf.learners._training import (
     AnalyticStep,
@@ -43,9 +44,9 @@ from rlhf.learners._training import (
     BestParameters,
     Minibatches,
     OptimizerName,
+    data_objective,
     make_optimizer,
     objective,
-    pair_accuracy,
     resolve_device,
     silent_logger,
 )
@@ -274,6 +275,21 @@ class PreferenceLearner(Generic[ScoreT]):
     def _pairs(self, dataset: PreferenceData) -> PairBatch:
         return PairBatch.from_dataset(dataset, self.arrays, self.device, self.model.score.uses_features)
 
+    def _statistics_or_pairs(self, dataset: PreferenceData) -> TrainingData:
+        """The dataset's sufficient statistics where the model's hand-derived loss reads them, else the
+        pairs as tensors (:mod:`rlhf.learners._pair_statistics`)."""
+        if supports_statistics(self.model.score):
+            return pair_statistics(self.model.score, dataset, self.arrays, self.device)
+        return self._pairs(dataset)
+
+    def _training_data(self, dataset: PreferenceData) -> TrainingData:
+        """Statistics for a full-batch fit on hand-derived gradients (Adam or quasi-Newton), else pairs."""
+        if not isinstance(dataset, PreferenceData):
+            return self._pairs(dataset)  # the one clear TypeError
+        full_batch = self.batch_size is None or self.batch_size >= len(dataset.labels)
+        fast = self.gradient == "auto" and self.optimizer_name in ("adam", "quasi_newton")
+        return self._statistics_or_pairs(dataset) if full_batch and fast else self._pairs(dataset)
+
     def _unlabelled(self, first: Segments, second: Segments) -> PairBatch:
         features = self.model.score.uses_features
         labels = torch.full((len(first),), 0.5, dtype=torch.float64, device=self.device)
@@ -309,10 +325,10 @@ class PreferenceLearner(Generic[ScoreT]):
         interval = self.log_interval if log_interval is None else int(log_interval)
         if steps < 1 or interval < 1:
             raise ValueError(f"n_steps and log_interval must be >= 1, got {steps}, {interval}")
-        pairs = self._pairs(dataset)
         params = self._trainable()
         if not params:
             raise ValueError("learn: nothing to fit (fit_reward=False and beta fixed)")
+        pairs = self._training_data(dataset)
         previous_threads = torch.get_num_threads()
         if self.num_threads is not None:
             torch.set_num_threads(self.num_threads)
@@ -323,11 +339,11 @@ class PreferenceLearner(Generic[ScoreT]):
         return self
 
     def _make_step(
-        self, pairs: PairBatch, params: list[torch.nn.Parameter]
+        self, pairs: TrainingData, params: list[torch.nn.Parameter]
     ) -> tuple[AnalyticStep | AutogradStep, torch.optim.lr_scheduler.LambdaLR | None]:
         model = cast("PreferenceModel[ScoreModel]", self.model)
         vjp = None
-        if self.optimizer_name == "adam" and self.gradient == "auto":
+        if (self.optimizer_name == "adam" and self.gradient == "auto") or not isinstance(pairs, PairBatch):
             vjp = analytic_gradient(self.model.score, pairs)
         if vjp is not None:
             step = AnalyticStep(
@@ -342,12 +358,16 @@ class PreferenceLearner(Generic[ScoreT]):
                 fit_beta=self.fit_beta,
             )
             return step, None
+        if not isinstance(pairs, PairBatch):
+            raise ValueError(
+                f"{type(self.model.score).__name__}: no hand-derived gradient for pair statistics"
+            )
         opt, scheduler = make_optimizer(params, self.optimizer_name, self.learning_rate, self.warmup_steps)
         return AutogradStep(model, pairs, params, opt, self.weight_decay), scheduler
 
     def _train(
         self,
-        pairs: PairBatch,
+        pairs: TrainingData,
         params: list[torch.nn.Parameter],
         steps: int,
         interval: int,
@@ -363,6 +383,7 @@ class PreferenceLearner(Generic[ScoreT]):
         batches = (
             None if full_batch else Minibatches(n, int(self.batch_size or n), self.generator, self.device)
         )
+        targets = training_targets(pairs)
         step_fn, scheduler = self._make_step(pairs, params)
         best = BestParameters(params, full_batch and self.select_best, self.device)
         step = 0
@@ -376,9 +397,9 @@ class PreferenceLearner(Generic[ScoreT]):
             log_now = step % interval == 0 or step == steps
             loss_value = float(loss_t) if (cb is not None or log_now) else math.nan
             if log_now:
-                labels = pairs.labels if rows is None else pairs.labels[rows]
-                self._record(loss_value, pair_accuracy(logits, labels), time.perf_counter() - start)
+                self._record(loss_value, targets.subset(rows).accuracy(logits), time.perf_counter() - start)
             if cb is not None:
+                logits = targets.subset(rows).per_pair(logits)
                 cb.update_locals({"self": self, "step": step, "loss_value": loss_value, "logits": logits})
                 if cb.on_step() is False:
                     break
@@ -389,7 +410,7 @@ class PreferenceLearner(Generic[ScoreT]):
             cb.on_training_end()
 
     def _fit_quasi_newton(
-        self, pairs: PairBatch, params: list[torch.nn.Parameter], steps: int, cb: BaseCallback | None
+        self, pairs: TrainingData, params: list[torch.nn.Parameter], steps: int, cb: BaseCallback | None
     ) -> None:
         """``optimizer="quasi_newton"``: one L-BFGS-B solve; ``n_updates`` counts its iterations."""
         start = time.perf_counter()
@@ -400,22 +421,24 @@ class PreferenceLearner(Generic[ScoreT]):
         self.n_updates += res.n_iter
         self.final_loss_ = self.best_loss_ = res.loss
         self.n_steps_done_, self.train_time_ = res.n_iter, time.perf_counter() - start
+        targets = training_targets(pairs)
         with torch.no_grad():
-            logits = self.model.logits(pairs)
-        self._record(res.loss, pair_accuracy(logits, pairs.labels), self.train_time_)
+            logits = data_objective(model, pairs, self.weight_decay)[1]
+        self._record(res.loss, targets.accuracy(logits), self.train_time_)
         if cb is not None:
+            logits = targets.per_pair(logits)
             cb.update_locals({"self": self, "step": res.n_iter, "loss_value": res.loss, "logits": logits})
             cb.on_step()
             cb.on_training_end()
 
     def _finish(
-        self, pairs: PairBatch, params: list[torch.nn.Parameter], best: BestParameters, full_batch: bool
+        self, pairs: TrainingData, params: list[torch.nn.Parameter], best: BestParameters, full_batch: bool
     ) -> None:
         self.final_loss_ = self.best_loss_ = None
         if full_batch and self.select_best:
             model = cast("PreferenceModel[ScoreModel]", self.model)
             with torch.no_grad():
-                final = float(objective(model, pairs, self.weight_decay)[0])
+                final = float(data_objective(model, pairs, self.weight_decay)[0])
             self.best_loss_ = min(float(best.loss), final)
             self.final_loss_ = best.restore_if_better(final, params)
 
@@ -439,16 +462,16 @@ class PreferenceLearner(Generic[ScoreT]):
 
     def loss(self, dataset: PreferenceData) -> float:
         """Mean cross-entropy of Eq. 1 on ``dataset`` (log-sigmoid arithmetic, no clipping)."""
-        pairs = self._pairs(dataset)
+        model = cast("PreferenceModel[ScoreModel]", self.model)
         with torch.no_grad():
-            logits = self.model.logits(pairs)
-            return float(torch.nn.functional.binary_cross_entropy_with_logits(logits, pairs.labels))
+            return float(data_objective(model, self._statistics_or_pairs(dataset), 0.0)[0])
 
     def accuracy(self, dataset: PreferenceData) -> float:
         """Fraction of non-tied labels (≠ 0.5) whose preferred segment the model prefers."""
-        pairs = self._pairs(dataset)
+        model = cast("PreferenceModel[ScoreModel]", self.model)
+        data = self._statistics_or_pairs(dataset)
         with torch.no_grad():
-            return pair_accuracy(self.model.logits(pairs), pairs.labels)
+            return training_targets(data).accuracy(data_objective(model, data, 0.0)[1])
 
     def gradients(
         self, dataset: PreferenceData, method: Literal["analytic", "autograd"] = "autograd"
@@ -459,21 +482,21 @@ class PreferenceLearner(Generic[ScoreT]):
         Raises:
             ValueError: ``method="analytic"`` for a model without hand-derived gradients.
         """
-        pairs = self._pairs(dataset)
         params = self._trainable()
         model = cast("PreferenceModel[ScoreModel]", self.model)
         if method == "autograd":
-            loss, _ = objective(model, pairs, self.weight_decay)
+            loss, _ = objective(model, self._pairs(dataset), self.weight_decay)
             grads = torch.autograd.grad(loss, params)
             return float(loss.detach()), [g.detach().cpu().numpy() for g in grads]
-        vjp = analytic_gradient(self.model.score, pairs)
+        data = self._statistics_or_pairs(dataset)
+        vjp = analytic_gradient(self.model.score, data)
         if vjp is None:
             raise ValueError(f"gradients: {type(self.model.score).__name__} has no hand-derived gradient")
         with torch.no_grad():
             loss2, _, grads2 = loss_and_gradients(
                 model,
                 vjp,
-                pairs.labels,
+                training_targets(data),
                 None,
                 beta=None,
                 weight_decay=self.weight_decay,

@@ -20,7 +20,14 @@ from numpy.typing import NDArray
 from rlhf.segments import Segments
 from rlhf.types import MDPArrays
 
-__all__ = ["PairBatch", "PreferenceData", "SegmentBatch", "signed_pair_index"]
+__all__ = [
+    "PairBatch",
+    "PreferenceData",
+    "SegmentBatch",
+    "check_preference_data",
+    "realised_features",
+    "signed_pair_index",
+]
 
 
 @runtime_checkable
@@ -117,10 +124,9 @@ class SegmentBatch:
         mask = ~mdp.terminal_mask[s]
         features = None
         if with_features:
-            phi = _deterministic_features(mdp, s, a, s2, mask)
-            if phi is None:
-                phi = mdp.transition_features(s, a, s2)
-            features = torch.as_tensor(phi, dtype=torch.float64, device=device)
+            features = torch.as_tensor(
+                realised_features(mdp, s, a, s2, mask), dtype=torch.float64, device=device
+            )
         return cls(
             torch.tensor(s, dtype=torch.int64, device=device),
             torch.tensor(a, dtype=torch.int64, device=device),
@@ -143,6 +149,15 @@ def _successors(mdp: MDPArrays) -> NDArray[np.int64] | None:
         return None
     out: NDArray[np.int64] = dense.argmax(axis=2)
     return out
+
+
+def realised_features(
+    mdp: MDPArrays, s: NDArray[np.int64], a: NDArray[np.int64], s2: NDArray[np.int64], mask: NDArray[np.bool_]
+) -> NDArray[np.float64]:
+    """``(N, L, K)``: realised ``φ(s_t, a_t, s_{t+1})`` of segment transitions (0 from absorbing states,
+    ``mask`` = not absorbing): a gather of ``φ̄`` on a deterministic MDP, else the MDP's own features."""
+    phi = _deterministic_features(mdp, s, a, s2, mask)
+    return mdp.transition_features(s, a, s2) if phi is None else phi
 
 
 def _deterministic_features(
@@ -207,27 +222,38 @@ class PairBatch:
             TypeError: ``dataset`` lacks ``first``, ``second`` or ``labels``.
             ValueError: mismatched lengths, no pairs, labels outside ``[0, 1]``, indices out of range.
         """
-        if not isinstance(dataset, PreferenceData):
-            raise TypeError(
-                "dataset: expected an object with first, second and labels (e.g. a PreferenceDataset)"
-            )
-        first, second = dataset.first, dataset.second
-        labels = np.asarray(dataset.labels, dtype=np.float64)
-        n = len(first)
-        if len(second) != n or labels.shape != (n,):
-            raise ValueError(
-                f"dataset: first ({len(first)}), second ({len(second)}) and labels {labels.shape} must have "
-                "the same length"
-            )
-        if n == 0:
-            raise ValueError("dataset: no preference pairs")
-        if not np.all(np.isfinite(labels)) or labels.min() < 0 or labels.max() > 1:
-            raise ValueError("dataset: labels must be probabilities P(first ≻ second) in [0, 1]")
+        first, second, labels = check_preference_data(dataset)
         return cls(
             SegmentBatch.from_segments(first, mdp, device, with_features),
             SegmentBatch.from_segments(second, mdp, device, with_features),
             torch.tensor(np.array(labels), dtype=torch.float64, device=device),
         )
+
+
+def check_preference_data(dataset: PreferenceData) -> tuple[Segments, Segments, NDArray[np.float64]]:
+    """``(first, second, labels)`` of a dataset, checked: pairs of equal count, at least one, labels in ``[0, 1]``.
+
+    Raises:
+        TypeError: ``dataset`` lacks ``first``, ``second`` or ``labels``.
+        ValueError: mismatched lengths, no pairs, labels outside ``[0, 1]``.
+    """
+    if not isinstance(dataset, PreferenceData):
+        raise TypeError(
+            "dataset: expected an object with first, second and labels (e.g. a PreferenceDataset)"
+        )
+    first, second = dataset.first, dataset.second
+    labels = np.asarray(dataset.labels, dtype=np.float64)
+    n = len(first)
+    if len(second) != n or labels.shape != (n,):
+        raise ValueError(
+            f"dataset: first ({len(first)}), second ({len(second)}) and labels {labels.shape} must have "
+            "the same length"
+        )
+    if n == 0:
+        raise ValueError("dataset: no preference pairs")
+    if not np.all(np.isfinite(labels)) or labels.min() < 0 or labels.max() > 1:
+        raise ValueError("dataset: labels must be probabilities P(first ≻ second) in [0, 1]")
+    return first, second, labels
 
 
 def signed_pair_index(pairs: PairBatch, n_actions: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from abc import abstractmethod
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -36,6 +37,7 @@ __all__ = [
     "DENSE_TORCH_LIMIT",
     "TABULAR_REGRET_LIMIT",
     "ExactRegret",
+    "OptimalPolicy",
     "RegretScore",
     "SuccessorFeatureRegret",
 ]
@@ -260,6 +262,20 @@ class SuccessorFeatureRegret(RegretScore):
         return (weights * v_pi).sum(dim=0)
 
 
+@dataclass(frozen=True, eq=False)
+class OptimalPolicy:
+    """One re-planning of :class:`ExactRegret`: the optimal policy and what ``V*`` is linear in under it.
+
+    By the envelope theorem the gradient of ``V*`` is that of ``basis · θ`` with ``basis`` held constant.
+    """
+
+    actions: NDArray[np.int64]
+    """``(S,)``: the optimal (deterministic) policy."""
+    basis: torch.Tensor
+    """Linear r̂: ψ_V^{π*} ``(S, K)``, ``V* = basis · w``; tabular r̂: ``M_{π*} (S, S)``,
+    ``V* = basis · R̂_{π*}`` with ``R̂_{π*}(s) = r̂(s, π*(s))``."""
+
+
 class ExactRegret(RegretScore):
     """Regret with ``V̂ = V*_r̂``, re-planned exactly whenever the score is computed (envelope theorem).
 
@@ -294,7 +310,9 @@ class ExactRegret(RegretScore):
         """``(S,)``: the optimal policy of the last re-planning (the next one's warm start)."""
         return self._actions
 
-    def _values(self, r_flat: torch.Tensor) -> torch.Tensor:
+    def replan(self, r_flat: torch.Tensor) -> OptimalPolicy:
+        """Re-plan for the reward table ``r_flat (S·A,)``: its optimal policy by policy iteration,
+        warm-started from the last one, and the constant that ``V*`` is linear in under that policy."""
         s_count, a_count = self.n_states, self.n_actions
         r_np = r_flat.detach().cpu().numpy().reshape(s_count, a_count)
         init = np.argmax(r_np, axis=1) if self._actions is None else self._actions
@@ -311,15 +329,24 @@ class ExactRegret(RegretScore):
         self._actions = acts
         pi = np.zeros((1, s_count, a_count))
         pi[0, np.arange(s_count), acts] = 1.0
-        term, device = self.terminal_mask, self.device
         if isinstance(self.reward, LinearScore):
             rhs = np.einsum("psa,sak->psk", pi, self.expected_features)
-            psi = self.solver.solve(pi, rhs)[0]
-            return torch.as_tensor(psi, dtype=torch.float64, device=device) @ self.reward.weights
-        eye = np.eye(s_count)[None].copy()
-        eye[:, term] = 0.0
-        m = self.solver.solve(pi, eye)[0]
-        r_pi = r_flat.reshape(s_count, a_count)[
-            torch.arange(s_count, device=device), torch.as_tensor(acts, device=device)
+            basis = self.solver.solve(pi, rhs)[0]
+        else:
+            eye = np.eye(s_count)[None].copy()
+            eye[:, self.terminal_mask] = 0.0
+            basis = self.solver.solve(pi, eye)[0]
+        return OptimalPolicy(acts, torch.as_tensor(basis, dtype=torch.float64, device=self.device))
+
+    def policy_values(self, plan: OptimalPolicy, r_flat: torch.Tensor) -> torch.Tensor:
+        """``V*_r̂ (S,)`` under ``plan`` (differentiable in the reward's parameters, the envelope gradient)."""
+        if isinstance(self.reward, LinearScore):
+            return plan.basis @ self.reward.weights
+        s_count = self.n_states
+        r_pi = r_flat.reshape(s_count, self.n_actions)[
+            torch.arange(s_count, device=self.device), torch.as_tensor(plan.actions, device=self.device)
         ]
-        return torch.as_tensor(m, dtype=torch.float64, device=device) @ r_pi
+        return plan.basis @ r_pi
+
+    def _values(self, r_flat: torch.Tensor) -> torch.Tensor:
+        return self.policy_values(self.replan(r_flat), r_flat)

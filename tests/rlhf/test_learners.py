@@ -344,7 +344,15 @@ def test_sparse_torch_transitions_give_the_dense_model(mdp, policy_set, small_da
         )
 
 
-ANALYTIC_KINDS = ["pr_reward", "pr_tabular", "advantage", "regret_sf_reward", "regret_sf_tabular"]
+ANALYTIC_KINDS = [
+    "pr_reward",
+    "pr_tabular",
+    "advantage",
+    "regret_sf_reward",
+    "regret_sf_tabular",
+    "regret_exact_reward",
+    "regret_exact_tabular",
+]
 
 
 def assert_gradients_agree(learner: PreferenceLearner, dataset) -> None:
@@ -371,15 +379,23 @@ def assert_gradients_agree(learner: PreferenceLearner, dataset) -> None:
 )
 def test_hand_derived_gradient_equals_autograd(kind, options, mdp, policy_set, small_dataset) -> None:
     options = dict(options)
-    if not kind.startswith("regret"):
+    if not kind.startswith("regret_sf"):
         options.pop("temperature", None)
     assert_gradients_agree(make(kind, mdp, policy_set, init_std=0.3, seed=3, **options), small_dataset)
 
 
+class _SubclassedExactRegret(ExactRegret):
+    """A subclass may change the forward: it gets autograd, not the hand-derived gradient."""
+
+
 def test_models_without_hand_derived_gradients_say_so(mdp, small_dataset) -> None:
-    learner = ExactRegretLearner(mdp, device="cpu")
+    a = as_tabular_mdp(mdp)
+    reward = LinearScore(a.n_features, expected_features=a.expected_features)
+    learner = ExactRegretLearner(mdp, model=_SubclassedExactRegret(reward, a), n_steps=20, device="cpu")
     with pytest.raises(ValueError, match="no hand-derived gradient"):
         learner.gradients(small_dataset, method="analytic")
+    before = learner.loss(small_dataset)
+    assert learner.learn(small_dataset).loss(small_dataset) < before
 
 
 @pytest.mark.parametrize("kind", ANALYTIC_KINDS)

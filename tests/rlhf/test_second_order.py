@@ -9,7 +9,7 @@ import torch
 
 from rlhf.labelers import make_synthetic_dataset
 from rlhf.learners import PartialReturnLearner, RegretLearner
-from rlhf.learners._second_order import grouped_feature_differences
+from rlhf.learners._pair_statistics import feature_pairs
 from rlhf.models import PairBatch
 from rlhf.successor_features import generate_policy_set
 from rlhf.types import as_tabular_mdp
@@ -48,18 +48,20 @@ def policy_set(mdp):
     )
 
 
-def test_sufficient_statistics_reproduce_the_pairs(mdp, noisy):
-    pairs = PairBatch.from_dataset(noisy, as_tabular_mdp(mdp), with_features=True)
-    rows, counts, ysum = grouped_feature_differences(pairs)
-    assert rows.shape[0] < len(pairs)  # 4-feature sums of short segments repeat
-    assert float(counts.sum()) == len(pairs)
-    assert float(ysum.sum()) == pytest.approx(float(pairs.labels.sum()))
+@pytest.mark.parametrize("chunk", [1 << 16, 37])
+def test_sufficient_statistics_reproduce_the_pairs(mdp, noisy, chunk):
+    a = as_tabular_mdp(mdp)
+    pairs = PairBatch.from_dataset(noisy, a, with_features=True)
+    stats = feature_pairs(noisy, a, chunk=chunk)
+    rows, labels = stats.rows, stats.labels
+    assert rows.shape[0] < len(pairs) and len(stats) == len(pairs)  # 4-feature sums of short segments repeat
+    assert labels.counts is not None and float(labels.counts.sum()) == len(pairs)
+    assert float(labels.counts @ labels.label_means) == pytest.approx(float(pairs.labels.sum()))
     w = torch.tensor([0.3, -1.0, 2.0, 0.5], dtype=torch.float64)[: rows.shape[1]]
     z_all = (pairs.first.features.sum(1) - pairs.second.features.sum(1)) @ w
+    np.testing.assert_allclose(labels.per_pair(rows @ w).numpy(), z_all.numpy(), rtol=1e-12, atol=1e-12)
     full = torch.nn.functional.binary_cross_entropy_with_logits(z_all, pairs.labels)
-    z = rows @ w
-    grouped = (counts @ torch.nn.functional.softplus(z) - ysum @ z) / len(pairs)
-    assert float(grouped) == pytest.approx(float(full), rel=1e-12)
+    assert float(labels.loss(rows @ w)) == pytest.approx(float(full), rel=1e-12)
 
 
 def test_linear_partial_return_matches_adam(mdp, noisy):
