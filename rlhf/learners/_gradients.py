@@ -343,7 +343,7 @@ def loss_and_gradients(
     if weight_decay:
         loss = loss + 0.5 * weight_decay * sum((q**2).sum() for q in score_params)
     if fit_score:
-        g = vjp(residual.mul(beta / n))
+        g = vjp(residual) * (beta / n)  # the VJP is linear: scale the (small) result, not the residual
         if weight_decay:
             g = g + weight_decay * score_params[0]
         grads.append(g)

@@ -276,6 +276,24 @@ def _segment_index(
     return idx
 
 
+DENSE_KEYS = 1 << 24
+"""Keys below this bound (or below 8 per key counted) are made distinct by a dense table, not a sort."""
+
+
+def _unique_keys(key: NDArray[np.int64], bound: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """``np.unique(key, return_inverse=True)`` for keys in ``[0, bound)``: by a dense table when the range
+    is small (no sort), else by sorting."""
+    if bound <= max(DENSE_KEYS, 8 * key.size):
+        present = np.zeros(bound, dtype=bool)
+        present[key] = True
+        uniq = np.flatnonzero(present)
+        number = np.zeros(bound, dtype=_index_dtype(uniq.size))
+        number[uniq] = np.arange(uniq.size)
+        return uniq.astype(np.int64), number[key].astype(np.int64)
+    uniq, inverse = np.unique(key, return_inverse=True)
+    return uniq, inverse.reshape(-1).astype(np.int64)
+
+
 def _distinct_segments(idx: NDArray[np.int64], base: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """The distinct rows of ``idx (M, L)`` (entries in ``[0, base)``) and each row's number."""
     length = idx.shape[1]
@@ -284,12 +302,12 @@ def _distinct_segments(idx: NDArray[np.int64], base: int) -> tuple[NDArray[np.in
         for t in range(length):
             key *= base
             key += idx[:, t]
-        uniq, inverse = np.unique(key, return_inverse=True)
+        uniq, inverse = _unique_keys(key, base**length)
         rows = np.empty((uniq.size, length), dtype=np.int64)
         for t in range(length - 1, -1, -1):
             rows[:, t] = uniq % base
             uniq //= base
-        return rows, inverse.reshape(-1).astype(np.int64)
+        return rows, inverse
     return _unique_rows(idx)  # type: ignore[return-value]
 
 
@@ -319,8 +337,7 @@ def table_pairs(
     u = segs.shape[0]
     key = seg_of[:n] * u + seg_of[n:]
     del seg_of
-    pairs, rows = np.unique(key, return_inverse=True)
-    rows = rows.reshape(-1).astype(np.int64)
+    pairs, rows = _unique_keys(key, u * u)
     dtype = _index_dtype(u)
     return TablePairs(
         torch.as_tensor(segs, device=device),
