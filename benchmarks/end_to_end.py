@@ -18,8 +18,11 @@ Units:
 * ``board100``: a 100×100 random board (10,000 states; ``--board`` sets the side), 1000 labels, 6-feature
   SF regret fit end to end. (At 100×100 the labeler, ``rlhf.labelers.SegmentStatistics.from_mdp``, builds
   dense ``(S, A, S, K)`` arrays — ≈ 19 GB — so this unit runs out of memory before the learner starts.)
-* ``million``: 1M stochastic labels on MDP_100: P_Σr and SF regret (``optimizer="quasi_newton"``), exact
-  regret (Adam, 500 steps).
+* ``million``: 1M stochastic labels on MDP_100, each fit in a fresh process: P_Σr and SF regret
+  (``optimizer="quasi_newton"``), exact regret (the default Adam, 500 steps; also with 2 torch threads
+  and quasi-Newton). Each row: ``learn()`` wall and CPU time (``time.process_time``), the process's peak
+  RSS after the dataset was made and after the fit, the final loss and the scaled return of r̂'s
+  policy. ``--million-rows`` picks rows.
 
 Each of our units prints wall time, the process's CPU time over the unit and the peak resident memory
 of the process so far. With ``--reference PATH`` (a checkout of Stephanehk/Learning-OA-From-Prefs) the
@@ -147,19 +150,42 @@ def board100() -> dict[str, Any]:
     return {"scaled_return": ev.scaled_return(learner.policy()), "n_policies": len(learner.policy_set)}
 
 
-def million() -> list[tuple[str, dict[str, Any]]]:
+MILLION_ROWS: dict[str, tuple[str, dict[str, Any]]] = {
+    "pr_qn": ("1M P_Σr (quasi-Newton)", {"optimizer": "quasi_newton", "n_steps": 200}),
+    "sf_qn": ("1M SF regret (quasi-Newton)", {"optimizer": "quasi_newton", "n_steps": 200}),
+    "exact": ("1M exact regret (Adam, 500 steps)", {}),
+    "exact_2t": ("1M exact regret (Adam, 500, 2 threads)", {"num_threads": 2}),
+    "exact_qn": ("1M exact regret (quasi-Newton)", {"optimizer": "quasi_newton", "n_steps": 200}),
+}
+
+
+def million_row(key: str) -> dict[str, Any]:
+    """One 1M-pair fit in this (fresh) process: the dataset, then ``learn()`` timed, its peak RSS."""
     mdp = load_reference_mdp(MDP_100).compile()
     ds = make_synthetic_dataset(
         mdp, 1_000_000, np.random.default_rng(0), label_model="regret", noise="stochastic"
     )
-    qn: dict[str, Any] = {"optimizer": "quasi_newton", "n_steps": 200}
+    ev = PolicyEvaluator.from_mdp(mdp)
+    before = peak_mb()
+    kwargs = MILLION_ROWS[key][1]
+    cls = {"pr": PartialReturnLearner, "sf": RegretLearner}.get(key[:2], ExactRegretLearner)
+    learner = cls(mdp, **kwargs)
+    t, c = time.perf_counter(), time.process_time()
+    learner.learn(ds)
+    wall, cpu = time.perf_counter() - t, time.process_time() - c
+    return {"wall_s": wall, "cpu_s": cpu, "peak_mb": peak_mb(), "peak_after_dataset_mb": before,
+            "loss": learner.final_loss_, "steps": learner.n_steps_done_,
+            "scaled_return": ev.scaled_return(learner.policy())}  # fmt: skip
+
+
+def million(keys: list[str]) -> list[tuple[str, dict[str, Any]]]:
+    """1M stochastic regret labels on MDP_100, each fit in its own process (so each peak RSS is its own:
+    interpreter + torch ≈ 280 MB, the dataset and its labelling, the fit)."""
     rows = []
-    for name, make in (
-        ("1M P_Σr (quasi-Newton)", lambda: PartialReturnLearner(mdp, **qn)),
-        ("1M SF regret (quasi-Newton)", lambda: RegretLearner(mdp, **qn)),
-        ("1M exact regret (Adam, 500 steps)", lambda: ExactRegretLearner(mdp)),
-    ):
-        rows.append((name, timed(lambda make=make: {"loss": make().learn(ds).final_loss_})))
+    for key in keys:
+        out = subprocess.run([sys.executable, __file__, "--million-row", key], check=True,
+                             capture_output=True, text=True).stdout  # fmt: skip
+        rows.append((MILLION_ROWS[key][0], json.loads(out.strip().splitlines()[-1])))
     return rows
 
 
@@ -210,7 +236,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reference", type=Path, default=None, help="a checkout of the authors' OA code")
     parser.add_argument("--rounds", type=int, default=1, help="alternations ours / reference per unit")
     parser.add_argument("--board", type=int, default=100, help="side of the large board (board100)")
+    parser.add_argument("--million-rows", nargs="+", default=list(MILLION_ROWS), choices=list(MILLION_ROWS))
+    parser.add_argument("--million-row", default=None, choices=list(MILLION_ROWS), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.million_row is not None:  # a child of the million unit: one fit, one JSON line
+        print(json.dumps(million_row(args.million_row)))
+        return 0
     BIG_BOARD[0] = args.board
     print(f"uptime: {os.popen('uptime').read().strip()}")
     units: dict[str, Callable[[], dict[str, Any]]] = {
@@ -221,8 +252,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     for name in args.only:
         if name == "million":
-            for label, row in million():
-                print(f"{label:36s} {fmt(row)}", flush=True)
+            for label, row in million(args.million_rows):
+                print(f"{label:40s} {fmt(row)}", flush=True)
             continue
         timed(units[name]) if name in ("u1", "u3") else None  # warm-up: first-call imports and caches
         ours: list[dict[str, Any]] = []

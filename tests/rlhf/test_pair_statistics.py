@@ -183,3 +183,32 @@ def test_learners_on_statistics_score_every_pair_as_the_pairs_do(
         # the merged rows' accuracy is that of the pairs, on the same logits (ties: equal scores, which
         # the statistics see as exact zeros and the pairs only to round-off, so compare on the former)
         assert accuracy == pytest.approx(np.mean((z > 0) == (noisy_regret.labels > 0.5)), abs=1e-12)
+
+
+@pytest.mark.parametrize("features", ["reward", "tabular"])
+def test_exact_regret_on_statistics_fits_what_the_per_pair_autograd_path_fits(
+    noisy_mdp, noisy_regret, features
+) -> None:
+    """The default exact-regret fit (Adam on the envelope gradient, statistics) and the per-pair autograd
+    fit reach the same loss and parameters at the default 500 steps."""
+    fits = [
+        ExactRegretLearner(noisy_mdp, features=features, gradient=g, seed=0, device="cpu").learn(noisy_regret)
+        for g in ("autograd", "auto")
+    ]
+    assert fits[1].final_loss_ == pytest.approx(fits[0].final_loss_, rel=1e-9)
+    np.testing.assert_allclose(fits[1].reward_matrix, fits[0].reward_matrix, rtol=1e-7, atol=1e-9)
+
+
+def test_exact_regret_quasi_newton_reaches_the_optimum_adam_approaches(noisy_mdp, noisy_regret) -> None:
+    """L-BFGS on the envelope gradient ends no higher than long Adam runs, and Adam started at its
+    solution finds nothing lower (stochastic labels: a finite optimum)."""
+    qn = ExactRegretLearner(noisy_mdp, optimizer="quasi_newton", n_steps=200, device="cpu").learn(noisy_regret)
+    adam = ExactRegretLearner(noisy_mdp, n_steps=3000, learning_rate=0.05, device="cpu").learn(noisy_regret)
+    assert qn.n_steps_done_ < 200
+    assert qn.final_loss_ <= adam.final_loss_ + 1e-7
+    np.testing.assert_allclose(qn.weights, adam.weights, atol=5e-3 * np.abs(qn.weights).max())
+    polish = ExactRegretLearner(
+        noisy_mdp, n_steps=300, learning_rate=1e-3, init_params=qn.weights, device="cpu"
+    ).learn(noisy_regret)
+    assert polish.final_loss_ >= qn.final_loss_ - 1e-9
+    assert qn.loss(noisy_regret) == pytest.approx(qn.final_loss_, rel=1e-12)
