@@ -60,6 +60,7 @@ __all__ = [
     "pair_statistics",
     "supports_statistics",
     "table_pairs",
+    "training_data",
     "training_targets",
 ]
 
@@ -416,3 +417,13 @@ def pair_statistics(
     if type(score) is LinearScore:
         return feature_pairs(dataset, mdp, device)
     return table_pairs(dataset, mdp.n_states, mdp.n_actions, mdp.terminal_mask, device)
+
+
+def training_data(
+    score: ScoreModel, dataset: PreferenceData, mdp: MDPArrays, device: torch.device | str, statistics: bool
+) -> PairBatch | PairStatistics:
+    """:func:`pair_statistics` if ``statistics`` is wanted and ``score`` reads them, else the pairs as a
+    :class:`~rlhf.models.PairBatch` (which also gives the one clear error for data that is not a dataset)."""
+    if statistics and supports_statistics(score) and isinstance(dataset, PreferenceData):
+        return pair_statistics(score, dataset, mdp, device)
+    return PairBatch.from_dataset(dataset, mdp, device, score.uses_features)

@@ -36,7 +36,7 @@ from stable_baselines3.common.logger import Logger
 
 from rlhf.callbacks import CallbackLike, init_callback
 from rlhf.learners._gradients import TrainingData, analytic_gradient, loss_and_gradients
-from rlhf.learners._pair_statistics import pair_statistics, supports_statistics, training_targets
+from rlhf.learners._pair_statistics import training_data, training_targets
 from rlhf.learners._second_order import fit_quasi_newton
 from rlhf.learners._training import (
     AnalyticStep,
@@ -275,20 +275,12 @@ class PreferenceLearner(Generic[ScoreT]):
     def _pairs(self, dataset: PreferenceData) -> PairBatch:
         return PairBatch.from_dataset(dataset, self.arrays, self.device, self.model.score.uses_features)
 
-    def _statistics_or_pairs(self, dataset: PreferenceData) -> TrainingData:
-        """The dataset's sufficient statistics where the model's hand-derived loss reads them, else the
-        pairs as tensors (:mod:`rlhf.learners._pair_statistics`)."""
-        if supports_statistics(self.model.score):
-            return pair_statistics(self.model.score, dataset, self.arrays, self.device)
-        return self._pairs(dataset)
-
-    def _training_data(self, dataset: PreferenceData) -> TrainingData:
-        """Statistics for a full-batch fit on hand-derived gradients (Adam or quasi-Newton), else pairs."""
-        if not isinstance(dataset, PreferenceData):
-            return self._pairs(dataset)  # the one clear TypeError
-        full_batch = self.batch_size is None or self.batch_size >= len(dataset.labels)
+    def _data(self, dataset: PreferenceData, fit: bool = False) -> TrainingData:
+        """Sufficient statistics where the score reads them (for a fit: full batch, hand-derived), else pairs."""
+        n = len(dataset.labels) if isinstance(dataset, PreferenceData) else 0
         fast = self.gradient == "auto" and self.optimizer_name in ("adam", "quasi_newton")
-        return self._statistics_or_pairs(dataset) if full_batch and fast else self._pairs(dataset)
+        wanted = not fit or (fast and (self.batch_size is None or self.batch_size >= n))
+        return training_data(self.model.score, dataset, self.arrays, self.device, wanted)
 
     def _unlabelled(self, first: Segments, second: Segments) -> PairBatch:
         features = self.model.score.uses_features
@@ -328,7 +320,7 @@ class PreferenceLearner(Generic[ScoreT]):
         params = self._trainable()
         if not params:
             raise ValueError("learn: nothing to fit (fit_reward=False and beta fixed)")
-        pairs = self._training_data(dataset)
+        pairs = self._data(dataset, fit=True)
         previous_threads = torch.get_num_threads()
         if self.num_threads is not None:
             torch.set_num_threads(self.num_threads)
@@ -358,10 +350,9 @@ class PreferenceLearner(Generic[ScoreT]):
                 fit_beta=self.fit_beta,
             )
             return step, None
-        if not isinstance(pairs, PairBatch):
-            raise ValueError(
-                f"{type(self.model.score).__name__}: no hand-derived gradient for pair statistics"
-            )
+        assert isinstance(
+            pairs, PairBatch
+        )  # statistics are only built for scores with hand-derived gradients
         opt, scheduler = make_optimizer(params, self.optimizer_name, self.learning_rate, self.warmup_steps)
         return AutogradStep(model, pairs, params, opt, self.weight_decay), scheduler
 
@@ -464,12 +455,12 @@ class PreferenceLearner(Generic[ScoreT]):
         """Mean cross-entropy of Eq. 1 on ``dataset`` (log-sigmoid arithmetic, no clipping)."""
         model = cast("PreferenceModel[ScoreModel]", self.model)
         with torch.no_grad():
-            return float(data_objective(model, self._statistics_or_pairs(dataset), 0.0)[0])
+            return float(data_objective(model, self._data(dataset), 0.0)[0])
 
     def accuracy(self, dataset: PreferenceData) -> float:
         """Fraction of non-tied labels (≠ 0.5) whose preferred segment the model prefers."""
         model = cast("PreferenceModel[ScoreModel]", self.model)
-        data = self._statistics_or_pairs(dataset)
+        data = self._data(dataset)
         with torch.no_grad():
             return training_targets(data).accuracy(data_objective(model, data, 0.0)[1])
 
@@ -488,7 +479,7 @@ class PreferenceLearner(Generic[ScoreT]):
             loss, _ = objective(model, self._pairs(dataset), self.weight_decay)
             grads = torch.autograd.grad(loss, params)
             return float(loss.detach()), [g.detach().cpu().numpy() for g in grads]
-        data = self._statistics_or_pairs(dataset)
+        data = self._data(dataset)
         vjp = analytic_gradient(self.model.score, data)
         if vjp is None:
             raise ValueError(f"gradients: {type(self.model.score).__name__} has no hand-derived gradient")
