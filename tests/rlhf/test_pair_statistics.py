@@ -202,7 +202,9 @@ def test_exact_regret_on_statistics_fits_what_the_per_pair_autograd_path_fits(
 def test_exact_regret_quasi_newton_reaches_the_optimum_adam_approaches(noisy_mdp, noisy_regret) -> None:
     """L-BFGS on the envelope gradient ends no higher than long Adam runs, and Adam started at its
     solution finds nothing lower (stochastic labels: a finite optimum)."""
-    qn = ExactRegretLearner(noisy_mdp, optimizer="quasi_newton", n_steps=200, device="cpu").learn(noisy_regret)
+    qn = ExactRegretLearner(noisy_mdp, optimizer="quasi_newton", n_steps=200, device="cpu").learn(
+        noisy_regret
+    )
     adam = ExactRegretLearner(noisy_mdp, n_steps=3000, learning_rate=0.05, device="cpu").learn(noisy_regret)
     assert qn.n_steps_done_ < 200
     assert qn.final_loss_ <= adam.final_loss_ + 1e-7
