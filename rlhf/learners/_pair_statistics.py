@@ -27,7 +27,8 @@ index range allows, features in chunks), so no per-pair float tensors exist at a
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import warnings
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
@@ -50,6 +51,7 @@ from rlhf.types import MDPArrays
 
 __all__ = [
     "FEATURE_CHUNK",
+    "MATRIX_ENTRIES",
     "FeaturePairs",
     "GroupedLabels",
     "PairLabels",
@@ -66,6 +68,10 @@ __all__ = [
 
 FEATURE_CHUNK = 1 << 16
 """Pairs per chunk when the realised feature differences are summed (bounds the temporary arrays)."""
+
+MATRIX_ENTRIES = 1 << 21
+"""Up to this many (distinct pair, transition) entries :attr:`TablePairs.uses_matrix` (default of
+:func:`table_pairs`)."""
 
 
 class Targets(Protocol):
@@ -207,6 +213,10 @@ class TablePairs:
     labels: GroupedLabels
     n_table: int
     """``S·A``."""
+    uses_matrix: bool = False
+    """Multiply by the sparse signed counts ``X (R, S·A)`` (few pairs: two products a step beat the
+    gathers), else gather segment scores (no ``(R, S·A)`` matrix: memory ``O(R)``)."""
+    _memo: dict[str, torch.Tensor] = field(default_factory=dict, init=False, repr=False)
 
     def __len__(self) -> int:
         return self.labels.n_pairs
@@ -220,13 +230,34 @@ class TablePairs:
         padded = torch.cat([table, table.new_zeros(1)])
         return padded[self.segments].sum(dim=1)
 
+    def _matrices(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``X (R, S·A)`` signed counts of the distinct pairs and ``Xᵀ``, sparse CSR (built once)."""
+        if "x" not in self._memo:
+            width = self.segments.shape[1]
+            cols = torch.cat([self.segments[self.first.long()], self.segments[self.second.long()]], dim=1)
+            rows = torch.arange(cols.shape[0], device=cols.device).repeat_interleave(2 * width)
+            sign = torch.cat([torch.ones(width), -torch.ones(width)]).to(torch.float64).repeat(cols.shape[0])
+            real = cols.reshape(-1) < self.n_table
+            index = torch.stack([rows[real], cols.reshape(-1)[real]])
+            shape = (cols.shape[0], self.n_table)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # "sparse CSR support is in beta"
+                coo = torch.sparse_coo_tensor(index, sign.to(cols.device)[real], shape, dtype=torch.float64)
+                self._memo["x"] = coo.coalesce().to_sparse_csr()
+                self._memo["xt"] = coo.t().coalesce().to_sparse_csr()
+        return self._memo["x"], self._memo["xt"]
+
     def differences(self, table: torch.Tensor) -> torch.Tensor:
         """``(R,)``: ``score(first) − score(second)`` of every distinct pair for the flat table."""
+        if self.uses_matrix:
+            return torch.mv(self._matrices()[0], table)
         s = self.segment_scores(table)
         return torch.index_select(s, 0, self.first) - torch.index_select(s, 0, self.second)
 
     def differences_transpose(self, g: torch.Tensor) -> torch.Tensor:
         """``(S·A,)``: the transpose of :meth:`differences` applied to ``g (R,)``."""
+        if self.uses_matrix:
+            return torch.mv(self._matrices()[1], g)
         u = self.n_segments
         g_seg = g.new_zeros(u).index_add_(0, self.first, g).index_add_(0, self.second, g, alpha=-1.0)
         width = self.segments.shape[1]
@@ -277,14 +308,14 @@ def _segment_index(
     return idx
 
 
-DENSE_KEYS = 1 << 24
-"""Keys below this bound (or below 8 per key counted) are made distinct by a dense table, not a sort."""
+DENSE_KEYS = 8
+"""Keys whose range is at most this many times their number are made distinct by a dense table, not a sort."""
 
 
 def _unique_keys(key: NDArray[np.int64], bound: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """``np.unique(key, return_inverse=True)`` for keys in ``[0, bound)``: by a dense table when the range
     is small (no sort), else by sorting."""
-    if bound <= max(DENSE_KEYS, 8 * key.size):
+    if bound <= DENSE_KEYS * key.size:
         present = np.zeros(bound, dtype=bool)
         present[key] = True
         uniq = np.flatnonzero(present)
@@ -318,8 +349,10 @@ def table_pairs(
     n_actions: int,
     terminal_mask: NDArray[np.bool_],
     device: torch.device | str = "cpu",
+    matrix_entries: int = MATRIX_ENTRIES,
 ) -> TablePairs:
-    """The :class:`TablePairs` of a dataset on a tabular MDP.
+    """The :class:`TablePairs` of a dataset on a tabular MDP (sparse ``X`` up to ``matrix_entries``
+    (distinct pair, transition) entries, segment gathers above).
 
     Raises:
         TypeError, ValueError: as :meth:`rlhf.models.PairBatch.from_dataset` (bad data, indices out of range).
@@ -346,6 +379,7 @@ def table_pairs(
         torch.as_tensor((pairs % u).astype(dtype), device=device),
         GroupedLabels.from_rows(rows, labels, device),
         n_table,
+        pairs.size * 2 * segs.shape[1] <= matrix_entries,
     )
 
 

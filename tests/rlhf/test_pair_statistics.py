@@ -56,13 +56,14 @@ dataset_args = st.tuples(
 
 
 @settings(max_examples=40, deadline=None)
-@given(dataset_args)
-def test_table_statistics_give_the_logits_loss_gradient_and_accuracy_of_the_pairs(mdps, args) -> None:
+@given(dataset_args, st.booleans())
+def test_table_statistics_give_the_logits_loss_gradient_and_accuracy_of_the_pairs(mdps, args, matrix) -> None:
     seed, n, length, repeat, kind = args
     mdp = mdps.random_mdp(seed % 7) if kind == "random" else mdps.chain_mdp(seed % 5, deterministic=False)
     a = as_tabular_mdp(mdp)
     ds = random_dataset(mdp, n, seed, length, repeat)
-    stats = table_pairs(ds, a.n_states, a.n_actions, a.terminal_mask)
+    stats = table_pairs(ds, a.n_states, a.n_actions, a.terminal_mask, matrix_entries=10**9 if matrix else 0)
+    assert stats.uses_matrix == matrix
     rng = np.random.default_rng(seed + 1)
     table = rng.normal(size=(a.n_states, a.n_actions)) * 3
     expected = direct_differences(ds, table, a.terminal_mask)
