@@ -41,7 +41,7 @@ def test_zero_init_is_stuck_and_the_linearised_warm_start_reaches_a_lower_loss(s
 
 def test_same_seed_same_bytes(stuck):
     m, data = stuck
-    a, b = _fit(m, data, n_steps=60), _fit(m, data, n_steps=60)
+    a, b = (_fit(m, data, n_steps=30, warm_start_rounds=3) for _ in range(2))
     assert a.warm_start == "linearised"
     assert a.weights.tobytes() == b.weights.tobytes()
     assert a.warm_start_loss_ == b.warm_start_loss_
@@ -53,7 +53,8 @@ def test_warm_start_never_ends_above_the_starting_loss(mdps, seed):
     data = make_synthetic_dataset(m, 80, np.random.default_rng(seed), label_model="regret", gamma=0.99)
     w0 = np.random.default_rng(seed).normal(size=m.reward_weights.shape)
     start = ExactRegretLearner(m, gamma=0.99, init_params=w0, device="cpu").loss(data)
-    warm = ExactRegretLearner(m, gamma=0.99, init_params=w0, n_steps=20, device="cpu").learn(data)
+    warm = ExactRegretLearner(m, gamma=0.99, init_params=w0, n_steps=20, warm_start_rounds=2, device="cpu")
+    warm.learn(data)
     # The starting point is one of the candidates and best-loss selection keeps the best point seen.
     assert warm.warm_start_loss_ <= start + 1e-12
     assert warm.best_loss_ <= start + 1e-12
