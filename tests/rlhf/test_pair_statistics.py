@@ -161,7 +161,7 @@ def test_learners_on_statistics_score_every_pair_as_the_pairs_do(
     forward (``model.logits`` of a ``PairBatch``) of every model that trains on statistics."""
     kw = {"features": features, "init_std": 0.7, "seed": 2, "device": "cpu"}
     learners = [
-        ExactRegretLearner(noisy_mdp, **kw),
+        ExactRegretLearner(noisy_mdp, warm_start="none", **kw),  # logits at the start, no warm start
         RegretLearner(noisy_mdp, policy_set=policy_set, **kw),
         PartialReturnLearner(noisy_mdp, **kw),
     ]
