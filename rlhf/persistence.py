@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 from rlhf.io import atomic_open, read_json, read_npz, write_json, write_npz
 
 if TYPE_CHECKING:
+    import gymnasium as gym
     import torch
 
 __all__ = [
@@ -40,6 +41,8 @@ __all__ = [
     "read_arrays",
     "read_config",
     "read_state_dict",
+    "space_config",
+    "space_from_config",
     "write_folder",
 ]
 
@@ -161,3 +164,61 @@ def read_state_dict(path: str | os.PathLike[str], device: Any = "cpu") -> dict[s
     ):
         raise ValueError(f"{file}: expected a state_dict (names to tensors)")
     return state
+
+
+_BOX_DTYPES = ("float16", "float32", "float64", "uint8", "int8", "int16", "int32", "int64")
+
+
+def space_config(space: gym.Space[Any], name: str) -> tuple[dict[str, Any], dict[str, NDArray[Any]]]:
+    """``(JSON description, arrays)`` of a ``Discrete`` or ``Box`` space, for :func:`space_from_config`
+    (a ``Box``'s bounds go to the arrays ``{name}_low`` / ``{name}_high``).
+
+    Raises:
+        ValueError: any other space.
+    """
+    import gymnasium as gym
+    import numpy as np
+
+    if isinstance(space, gym.spaces.Discrete):
+        return {"type": "Discrete", "n": int(space.n), "start": int(space.start)}, {}
+    if isinstance(space, gym.spaces.Box) and np.dtype(space.dtype).name in _BOX_DTYPES:
+        desc = {"type": "Box", "shape": [int(d) for d in space.shape], "dtype": np.dtype(space.dtype).name}
+        return desc, {f"{name}_low": np.asarray(space.low), f"{name}_high": np.asarray(space.high)}
+    raise ValueError(f"{name}: only Discrete and Box spaces are saved, got {space}")
+
+
+def space_from_config(desc: Any, arrays: Mapping[str, NDArray[Any]], name: str, where: str) -> gym.Space[Any]:
+    """The space :func:`space_config` described, checked (``where`` names the file in errors).
+
+    Raises:
+        ValueError: a description or bounds that do not make a valid ``Discrete`` or ``Box``.
+    """
+    import gymnasium as gym
+    import numpy as np
+
+    def bad(what: str) -> ValueError:
+        return ValueError(f"{where}: {name}: {what}")
+
+    if not isinstance(desc, dict):
+        raise bad(f"expected a space description (JSON object), got {type(desc).__name__}")
+    kind = desc.get("type")
+    if kind == "Discrete":
+        n, start = desc.get("n"), desc.get("start", 0)
+        if not (isinstance(n, int) and isinstance(start, int) and 1 <= n <= 2**31 and abs(start) <= 2**31):
+            raise bad(f"expected integers n >= 1 and start, got n={n!r}, start={start!r}")
+        return gym.spaces.Discrete(n, start=start)
+    if kind != "Box":
+        raise bad(f"expected type Discrete or Box, got {kind!r}")
+    shape, dtype = desc.get("shape"), desc.get("dtype")
+    if not (isinstance(shape, list) and shape and all(isinstance(d, int) and d >= 1 for d in shape)):
+        raise bad(f"expected a non-empty list of positive sizes as shape, got {shape!r}")
+    if dtype not in _BOX_DTYPES:
+        raise bad(f"expected a dtype in {', '.join(_BOX_DTYPES)}, got {dtype!r}")
+    low, high = arrays.get(f"{name}_low"), arrays.get(f"{name}_high")
+    if low is None or high is None:
+        raise bad(f"the bounds {name}_low / {name}_high are missing")
+    if low.shape != tuple(shape) or high.shape != tuple(shape) or low.dtype.kind not in "fiu":
+        raise bad(f"expected numeric bounds of shape {tuple(shape)}, got {low.shape} and {high.shape}")
+    if np.isnan(low).any() or np.isnan(high).any() or (low > high).any():
+        raise bad("bounds with NaN or low > high")
+    return gym.spaces.Box(low=low, high=high, shape=tuple(shape), dtype=np.dtype(dtype))

@@ -5,8 +5,10 @@ the true reward vs random, all scored under the true reward (:mod:`rlhf.experime
 Outputs in ``--out``: ``config.json``, ``results.json`` (``{"env", "teacher", "n_pairs", "methods":
 {name: {"true_return", "true_return_std", "scaled_return"}}}``), ``details.json`` (per seed, the
 learners' fit and speed, the oracle's return), ``curves.png`` (PPO's true return, mean ± std over
-seeds), ``tb/`` (TensorBoard: PPO's logs and ``eval/true_return``), and ``oracle/`` (the cached DQN
-oracle, where one is trained).
+seeds), ``tb/`` (TensorBoard: PPO's logs and ``eval/true_return``), ``models/seed{N}/advantage`` and
+``models/seed{N}/regret`` (the fitted learners: Â* and the regret model's r̂, for
+``rlhf.learners.neural.NeuralLearner.load``), and ``oracle/`` (the cached DQN oracle, where one is
+trained).
 """
 
 from __future__ import annotations
@@ -148,5 +150,5 @@ def run(args: Args) -> int:
         m = summary["methods"][name]
         scaled = "" if m["scaled_return"] is None else f"  scaled {m['scaled_return']:.3f}"
         print(f"  {name:<20} true return {m['true_return']:9.2f} ± {m['true_return_std']:.2f}{scaled}")
-    print(f"wrote {args.out / 'results.json'}, curves.png, details.json, tb/")
+    print(f"wrote {args.out / 'results.json'}, curves.png, details.json, tb/, models/")
     return 0

@@ -46,6 +46,21 @@ def test_quick_delivery_run_end_to_end(tmp_path: Path, capsys: pytest.CaptureFix
         and details["config"]["env_kwargs"]["observation"] == "coordinates"
     )
     assert "greedy_advantage" in capsys.readouterr().out
+    # the fitted learners are saved: the loaded Â*'s greedy policy scores what the run reported
+    import gymnasium as gym
+
+    from rlhf.learners.neural import NeuralLearner, NeuralRegretLearner
+    from rlhf.rollouts import projected_scaled_return
+
+    saved = details["per_seed"][0]["learners"]
+    assert saved["advantage"]["saved"] == "models/seed3/advantage"
+    advantage = NeuralLearner.load(out / saved["advantage"]["saved"])
+    assert advantage.epochs_done_ == saved["advantage"]["epochs"]
+    env = gym.make("delivery_env/Delivery-v0", observation="coordinates")
+    scaled = projected_scaled_return(advantage.greedy_policy(), env, gamma=0.999)
+    assert scaled == pytest.approx(results["methods"]["greedy_advantage"]["scaled_return"], abs=1e-12)
+    regret = NeuralRegretLearner.load(out / saved["regret"]["saved"])
+    assert regret.gamma == 0.999 and regret.epochs_done_ == saved["regret"]["epochs"]
 
 
 @pytest.mark.slow

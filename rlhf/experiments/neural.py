@@ -50,6 +50,7 @@ from rlhf.wrappers import ActionValueReward, LearnedRewardVecEnv
 
 __all__ = [
     "METHODS",
+    "MODELS_FOLDER",
     "PPO_METHODS",
     "NeuralConfig",
     "Oracle",
@@ -72,6 +73,8 @@ METHODS: tuple[str, ...] = (
     "random",
 )
 PPO_METHODS: tuple[str, ...] = ("ppo_partial_return", "ppo_regret", "ppo_true_reward")
+MODELS_FOLDER = "models"
+"""``OUT/models/seed{N}/{advantage,regret}``: the fitted learners (``NeuralLearner.load``)."""
 OracleKind = Literal["auto", "tabular", "dqn", "cached"]
 
 
@@ -339,15 +342,17 @@ def run_seed(
     regret = NeuralRegretLearner(env.observation_space, env.action_space, gamma=config.gamma, **kw).learn(
         prefs
     )
+    models = {"advantage": advantage, "regret": regret}
     learners = {
         name: {
+            "saved": str(lr.save(out_dir / MODELS_FOLDER / f"seed{seed}" / name).relative_to(out_dir)),
             "epochs": lr.epochs_done_,
             "best_epoch": lr.best_epoch_,
             "val_loss": lr.best_val_loss_,
             "train_seconds": round(lr.train_time_, 3),
             "pair_epochs_per_second": round(lr.pair_epochs_per_second_, 1),
         }
-        for name, lr in (("advantage", advantage), ("regret", regret))
+        for name, lr in models.items()
     }
     progress(f"seed {seed}: learners fitted")
     methods: dict[str, dict[str, Any]] = {
@@ -439,7 +444,8 @@ def run_comparison(
     progress: Callable[[str], None] = lambda _: None,
 ) -> dict[str, Any]:
     """All seeds; writes ``results.json`` (:func:`summarize`), ``details.json`` (per seed: methods,
-    learners, curves; the oracle), ``curves.png`` and TensorBoard logs under ``tb/``; returns the
+    learners, curves; the oracle), ``curves.png``, TensorBoard logs under ``tb/`` and the fitted
+    learners under ``models/seed{N}/advantage`` and ``.../regret`` (``NeuralLearner.load``); returns the
     summary."""
     import torch
 

@@ -19,9 +19,11 @@ split (the parameters with the lowest held-out loss are kept), an ensemble of ``
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, TypeVar, cast
 
 import gymnasium as gym
@@ -33,12 +35,25 @@ from stable_baselines3.common.logger import HumanOutputFormat, KVWriter, Logger
 from torch.optim.adam import adam as adam_update
 
 from rlhf.learners.base import resolve_device
+from rlhf.learners.neural_state import load_checked_state, restore_generator, training_record
 from rlhf.models import MLPScore, PairBatch, ScoreModel
 from rlhf.models.neural import ActionHeads, BellmanRegretScore, ScoreEnsemble, member_differences
 from rlhf.models.rollout_batch import ObservationEncoder, rollout_pairs
+from rlhf.persistence import (
+    ARRAYS_FILE,
+    STATE_FILE,
+    atomic_folder,
+    read_arrays,
+    read_config,
+    read_state_dict,
+    space_config,
+    space_from_config,
+    write_folder,
+)
 from rlhf.rollouts import RolloutPreferences
 
 __all__ = [
+    "NEURAL_FORMAT_VERSION",
     "GreedyActionPolicy",
     "NeuralAdvantageLearner",
     "NeuralLearner",
@@ -64,6 +79,10 @@ def discrete_actions(space: gym.Space[Any], where: str = "action_space") -> int:
 
 
 LearnerT = TypeVar("LearnerT", bound="NeuralLearner")
+
+NEURAL_FORMAT_VERSION = 1
+"""Version of the neural learners' saved folders (:meth:`NeuralLearner.save`)."""
+_SAVED_STATE = ("num_timesteps", "epochs_done_", "best_epoch_", "train_time_", "pair_epochs_per_second_")
 
 
 class _Adam:
@@ -176,6 +195,8 @@ class NeuralLearner:
             raise ValueError(f"num_threads: expected None or >= 1, got {num_threads}")
         self.encoder = ObservationEncoder.from_space(observation_space, fourier_features)
         self.n_actions = discrete_actions(action_space)
+        self.observation_space, self.action_space = observation_space, action_space
+        self.fourier_features = int(fourier_features)
         self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
         self.n_members, self.bootstrap, self.beta = int(n_members), bool(bootstrap), float(beta)
         self.learning_rate, self.batch_size, self.n_epochs = (
@@ -333,6 +354,104 @@ class NeuralLearner:
             diffs, _ = member_differences(self.model, pairs)
         return torch.sigmoid(self.beta * diffs.mean(dim=0)).cpu().numpy()
 
+    # ------------------------------------------------------------------ persistence
+    def _params(self) -> dict[str, Any]:
+        """The constructor's keyword arguments that rebuild this learner (JSON-able)."""
+        return {
+            "hidden_sizes": list(self.hidden_sizes),
+            "fourier_features": self.fourier_features,
+            "n_members": self.n_members,
+            "bootstrap": self.bootstrap,
+            "beta": self.beta,
+            "learning_rate": self.learning_rate,
+            "batch_size": self.batch_size,
+            "n_epochs": self.n_epochs,
+            "validation_fraction": self.validation_fraction,
+            "patience": self.patience,
+            "weight_decay": self.weight_decay,
+            "seed": self.seed,
+            "num_threads": self.num_threads,
+        }
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write the folder ``path`` (:mod:`rlhf.persistence`): ``config.json`` (class, version, spaces,
+        settings, training record), ``model.pt`` (the ``state_dict``, ensemble members included) and
+        ``arrays.npz`` (the spaces' bounds and the random generator's state, so a loaded learner's next
+        :meth:`learn` draws what this one's would). Returns ``path``."""
+        obs_desc, obs_arrays = space_config(self.observation_space, "observation_space")
+        act_desc, act_arrays = space_config(self.action_space, "action_space")
+        config = {
+            "class": type(self).__name__,
+            "format_version": NEURAL_FORMAT_VERSION,
+            "observation_space": obs_desc,
+            "action_space": act_desc,
+            "params": self._params(),
+            "state": {name: getattr(self, name) for name in _SAVED_STATE}
+            | {
+                "best_val_loss_": self.best_val_loss_,
+                # JSON has no NaN (e.g. val_accuracy when every held-out label is a tie): null
+                "history_": [
+                    {k: v if math.isfinite(v) else None for k, v in h.items()} for h in self.history_
+                ],
+            },
+        }
+        arrays = {**obs_arrays, **act_arrays, "generator_state": self.generator.get_state().numpy()}
+        with atomic_folder(path) as folder:
+            write_folder(folder, config, arrays, self.model.state_dict())
+        return Path(path)
+
+    @classmethod
+    def load(
+        cls: type[LearnerT],
+        path: str | os.PathLike[str],
+        device: str | torch.device = "auto",
+        logger: Logger | None = None,
+    ) -> LearnerT:
+        """A learner written by :meth:`save`. ``NeuralLearner.load`` takes any of the neural learners
+        (the saved class decides); ``NeuralRegretLearner.load`` refuses another class.
+
+        Raises:
+            ValueError: one line naming the file, for a missing, corrupt or hostile folder: another
+                class or format version, settings the constructor refuses, a ``state_dict`` whose names,
+                shapes or dtypes do not fit the saved settings or that holds non-finite numbers, a
+                pickle anywhere (``model.pt`` is read with ``torch.load(weights_only=True)``, the
+                arrays with ``allow_pickle=False``).
+        """
+        path = Path(path)
+        classes = {c.__name__: c for c in _neural_classes() if issubclass(c, cls)}
+        config = read_config(path, sorted(classes), NEURAL_FORMAT_VERSION)
+        params, state = config.get("params"), config.get("state")
+        if not isinstance(params, dict) or not isinstance(state, dict):
+            raise ValueError(f"{path / 'config.json'}: expected 'params' and 'state' objects")
+        spaces_names = ("observation_space", "action_space")
+        boxes = [
+            n for n in spaces_names if isinstance(config.get(n), dict) and config[n].get("type") == "Box"
+        ]
+        arrays = read_arrays(path, ["generator_state", *(f"{n}_{b}" for n in boxes for b in ("low", "high"))])
+        where = str(path / "config.json")
+        spaces = [space_from_config(config.get(n), arrays, n, where) for n in spaces_names]
+        target = classes[config["class"]]
+        try:
+            learner = target(*spaces, device=device, logger=logger, **params)
+        except (TypeError, ValueError) as e:
+            first = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise ValueError(f"{where}: the saved params do not fit {target.__name__} ({first})") from None
+        load_checked_state(learner.model, read_state_dict(path, learner.device), path / STATE_FILE)
+        for name, value in training_record(state, _SAVED_STATE, where).items():
+            setattr(learner, name, value)
+        restore_generator(learner.generator, arrays["generator_state"], str(path / ARRAYS_FILE))
+        return learner
+
+
+def _neural_classes() -> list[type[NeuralLearner]]:
+    out: list[type[NeuralLearner]] = [NeuralLearner]
+    todo = [NeuralLearner]
+    while todo:
+        for sub in todo.pop().__subclasses__():
+            out.append(sub)
+            todo.append(sub)
+    return out
+
 
 class NeuralRewardLearner(NeuralLearner):
     """r̂ under the partial-return model (Eq. 2): ``g(o, a) = r̂(o, a)``, an MLP with one head per action
@@ -369,7 +488,8 @@ class NeuralRegretLearner(NeuralLearner):
         consistency_weight: float = 1.0,
         **kwargs: Any,
     ) -> None:
-        self.gamma, self.temperature, self.consistency_weight = gamma, temperature, consistency_weight
+        self.gamma, self.temperature = float(gamma), float(temperature)
+        self.consistency_weight = float(consistency_weight)
         super().__init__(observation_space, action_space, **kwargs)
 
     def _build_member(self) -> ScoreModel:
@@ -382,6 +502,14 @@ class NeuralRegretLearner(NeuralLearner):
             consistency_weight=self.consistency_weight,
             generator=self.generator,
         )
+
+    def _params(self) -> dict[str, Any]:
+        return {
+            **super()._params(),
+            "gamma": self.gamma,
+            "temperature": self.temperature,
+            "consistency_weight": self.consistency_weight,
+        }
 
     def q_values(self, observations: Any) -> NDArray[np.float64]:
         """``(n, A)``: the learned ``Q ≈ Q*_r̂`` (mean over members)."""
@@ -424,3 +552,13 @@ class GreedyActionPolicy:
         batch = obs[None] if single else obs
         actions = np.argmax(np.asarray(self.values(batch)), axis=-1).astype(np.int64)
         return (actions.reshape(()) if single else actions), state
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str], device: str | torch.device = "auto") -> GreedyActionPolicy:
+        """``argmax_a Â*(o, a)`` of a :class:`NeuralAdvantageLearner` saved at ``path`` (the same as
+        ``NeuralAdvantageLearner.load(path).greedy_policy()``).
+
+        Raises:
+            ValueError: as :meth:`NeuralLearner.load`; a folder of another learner class.
+        """
+        return NeuralAdvantageLearner.load(path, device=device).greedy_policy()
