@@ -36,8 +36,8 @@ from torch.optim.adam import adam as adam_update
 
 from rlhf.learners.base import resolve_device
 from rlhf.learners.neural_state import load_checked_state, restore_generator, training_record
-from rlhf.models import MLPScore, PairBatch, ScoreModel
-from rlhf.models.neural import ActionHeads, BellmanRegretScore, ScoreEnsemble, member_differences
+from rlhf.models import MLPScore, ScoreModel
+from rlhf.models.neural import ActionHeads, BellmanRegretScore, PackedPairs, PackedScores, ScoreEnsemble
 from rlhf.models.rollout_batch import ObservationEncoder, rollout_pairs
 from rlhf.persistence import (
     ARRAYS_FILE,
@@ -98,16 +98,12 @@ class _Adam:
         self.steps = [torch.zeros((), dtype=torch.float32, device=p.device) for p in self.params]
         self.fused = all(p.device.type in ("cpu", "cuda") for p in self.params)
 
-    def zero_grad(self) -> None:
-        for p in self.params:
-            p.grad = None
-
-    def step(self) -> None:
-        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in self.params]
+    def step(self, grads: Sequence[torch.Tensor]) -> None:
+        """One update of ``params`` by ``grads`` (one per parameter, in order)."""
         with torch.no_grad():
             adam_update(
                 self.params,
-                grads,
+                list(grads),
                 self.exp_avgs,
                 self.exp_avg_sqs,
                 [],
@@ -239,9 +235,16 @@ class NeuralLearner:
         n_val = min(n_val, n - 1)
         return perm[n_val:].to(self.device), perm[:n_val].to(self.device)
 
-    def _loss(self, pairs: PairBatch, weights: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def _packed(self) -> PackedScores:
+        if not isinstance(self.model, PackedScores):
+            raise TypeError(f"{type(self).__name__}: its model does not score PackedPairs")
+        return self.model
+
+    def _loss(
+        self, scorer: PackedScores, pairs: PackedPairs, weights: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """(mean member cross-entropy + penalty + L2, mean logits (N,) detached)."""
-        diffs, penalty = member_differences(self.model, pairs)
+        diffs, penalty = scorer.packed_member_differences(pairs)
         logits = self.beta * diffs
         labels = pairs.labels.expand_as(logits)
         loss = F.binary_cross_entropy_with_logits(logits, labels, weight=weights) + penalty
@@ -249,23 +252,26 @@ class NeuralLearner:
             loss = loss + 0.5 * self.weight_decay * sum((p**2).sum() for p in self.model.parameters())
         return loss, logits.detach().mean(dim=0)
 
-    def _evaluate(self, pairs: PairBatch, chunk: int = 65_536) -> tuple[float, float]:
+    def _evaluate(self, pairs: PackedPairs, chunk: int = 65_536) -> tuple[float, float]:
         """(objective, accuracy on non-tied labels) of ``pairs``, without gradients."""
         total, correct, decided = 0.0, 0, 0
+        scorer = self._packed()
         with torch.no_grad():
             for lo in range(0, len(pairs), chunk):
-                rows = torch.arange(lo, min(lo + chunk, len(pairs)), device=self.device)
-                part = pairs[rows]
-                loss, logits = self._loss(part, None)
+                part = pairs.rows(torch.arange(lo, min(lo + chunk, len(pairs)), device=self.device))
+                loss, logits = self._loss(scorer, part, None)
                 total += float(loss) * len(part)
                 mask = part.labels != 0.5
                 correct += int(((logits > 0) == (part.labels > 0.5))[mask].sum())
                 decided += int(mask.sum())
         return total / len(pairs), correct / decided if decided else math.nan
 
+    def _pack(self, prefs: RolloutPreferences) -> PackedPairs:
+        return PackedPairs.from_pairs(rollout_pairs(prefs, self.encoder, self.device))
+
     def learn(self: LearnerT, prefs: RolloutPreferences) -> LearnerT:
         """Fit the model to ``prefs`` (continuing from the current parameters); returns ``self``."""
-        pairs = rollout_pairs(prefs, self.encoder, self.device)
+        pairs = self._pack(prefs)
         previous = torch.get_num_threads()
         if self.num_threads is not None:
             torch.set_num_threads(self.num_threads)
@@ -275,29 +281,28 @@ class NeuralLearner:
             torch.set_num_threads(previous)
         return self
 
-    def _train(self, pairs: PairBatch) -> None:
+    def _train(self, pairs: PackedPairs) -> None:
         train_rows, val_rows = self._split(len(pairs))
-        train, val = pairs[train_rows], (pairs[val_rows] if val_rows.numel() else None)
+        train, val = pairs.rows(train_rows), (pairs.rows(val_rows) if val_rows.numel() else None)
         n, k = len(train), self.n_members
         weights = None
         if k > 1 and self.bootstrap:
             rates = torch.ones(k, n, dtype=torch.float64)
             weights = torch.poisson(rates, generator=self.generator).to(self.device)
+        scorer = self._packed()
         opt = _Adam(list(self.model.parameters()), self.learning_rate)
         best_state, best_loss, stale = None, math.inf, 0
         start = time.perf_counter()
         for epoch in range(1, self.n_epochs + 1):
             perm = torch.randperm(n, generator=self.generator).to(self.device)
-            running = 0.0
+            running = torch.zeros((), dtype=torch.float64, device=self.device)
             for lo in range(0, n, self.batch_size):
                 rows = perm[lo : lo + self.batch_size]
-                loss, _ = self._loss(train[rows], None if weights is None else weights[:, rows])
-                opt.zero_grad()
-                loss.backward()  # type: ignore[no-untyped-call]
-                opt.step()
-                running += float(loss.detach()) * int(rows.numel())
-                self.num_timesteps += int(rows.numel())
-            record = {"epoch": float(epoch), "train_loss": running / n}
+                loss, _ = self._loss(scorer, train.rows(rows), None if weights is None else weights[:, rows])
+                opt.step(torch.autograd.grad(loss, opt.params))
+                running += loss.detach() * rows.numel()
+            self.num_timesteps += n
+            record = {"epoch": float(epoch), "train_loss": float(running) / n}
             if val is not None:
                 record["val_loss"], record["val_accuracy"] = self._evaluate(val)
             self.history_.append(record)
@@ -349,9 +354,9 @@ class NeuralLearner:
 
     def predict_proba(self, prefs: RolloutPreferences) -> NDArray[np.float64]:
         """``(N,)``: the model's ``P(first ≻ second)`` (Eq. 8) for the pairs of ``prefs`` (labels unused)."""
-        pairs = rollout_pairs(prefs, self.encoder, self.device)
+        pairs = self._pack(prefs)
         with torch.no_grad():
-            diffs, _ = member_differences(self.model, pairs)
+            diffs, _ = self._packed().packed_member_differences(pairs)
         return torch.sigmoid(self.beta * diffs.mean(dim=0)).cpu().numpy()
 
     # ------------------------------------------------------------------ persistence

@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -13,6 +14,9 @@ from torch import nn
 
 from rlhf.models.base import TransitionScore
 from rlhf.models.batch import SegmentBatch
+
+if TYPE_CHECKING:
+    from rlhf.models.neural import PackedPairs
 
 __all__ = ["MLPScore"]
 
@@ -111,6 +115,14 @@ class MLPScore(TransitionScore):
             obs = self.state_observations[obs]
         out = self.action_scores(obs.to(self._dtype))
         return out.gather(-1, batch.actions[..., None])[..., 0].to(torch.float64)
+
+    def packed_member_differences(self, pairs: PackedPairs) -> tuple[torch.Tensor, torch.Tensor]:
+        """``((1, N), 0)``: the score differences of :class:`~rlhf.models.neural.PackedPairs`, the
+        network run once on both segments' observations (no extra loss term)."""
+        out = self.action_scores(pairs.observations.to(self._dtype))  # (N, 2, L, A)
+        g = out.gather(-1, pairs.actions[..., None])[..., 0].to(torch.float64)
+        diff = (g * pairs.signed_mask).sum(dim=(1, 2))[None]
+        return diff, torch.zeros((), dtype=torch.float64, device=diff.device)
 
     def flat_score_table(self) -> torch.Tensor:
         if self.state_observations is None or self.state_mask is None:

@@ -11,12 +11,17 @@
 
 Models that add a term to the training loss meet :class:`PenalisedScore`; ensembles
 :class:`MemberScores`.
+
+Training reads :class:`PackedPairs`: a pair's two segments side by side in contiguous tensors, so a
+minibatch is a handful of row gathers and each network runs once per step on both segments
+(:class:`PackedScores`: ``packed_member_differences``, met by all three models here).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import torch
@@ -31,6 +36,8 @@ __all__ = [
     "ActionHeads",
     "BellmanRegretScore",
     "MemberScores",
+    "PackedPairs",
+    "PackedScores",
     "PenalisedScore",
     "ScoreEnsemble",
     "member_differences",
@@ -62,6 +69,91 @@ class MemberScores(Protocol):
     def member_differences(self, pairs: PairBatch) -> tuple[torch.Tensor, torch.Tensor]:
         """``(differences (k, N), summed penalty ())``."""
         ...
+
+
+@dataclass(frozen=True, eq=False)
+class PackedPairs:
+    """``N`` labelled rollout pairs, the two segments of a pair side by side (index 0 the first, 1
+    the second), contiguous, for minibatches by :meth:`rows`. Built once by :meth:`from_pairs`."""
+
+    observations: torch.Tensor
+    """``(N, 2, L, D)``: o_0 … o_{L−1} of both segments."""
+    final_observations: torch.Tensor
+    """``(N, 2, D)``: o_L."""
+    actions: torch.Tensor
+    """``(N, 2, L)`` int64."""
+    mask: torch.Tensor
+    """``(N, 2, L)`` float64: 0 for transitions from the absorbing state."""
+    signed_mask: torch.Tensor
+    """``(N, 2, L)`` float64: ``mask`` for the first segment, ``−mask`` for the second (a score
+    difference is ``Σ g · signed_mask``)."""
+    alive: torch.Tensor
+    """``(N, 2, L)`` in the observations' dtype: 0 where the transition entered a terminal state."""
+    labels: torch.Tensor
+    """``(N,)`` float64."""
+
+    def __len__(self) -> int:
+        return int(self.labels.shape[0])
+
+    def rows(self, index: torch.Tensor) -> PackedPairs:
+        """The pairs ``index`` (an int64 index tensor), unchecked (the fields are consistent by construction)."""
+        return PackedPairs(*(t.index_select(0, index) for t in self._fields()))
+
+    def _fields(self) -> tuple[torch.Tensor, ...]:
+        return (
+            self.observations,
+            self.final_observations,
+            self.actions,
+            self.mask,
+            self.signed_mask,
+            self.alive,
+            self.labels,
+        )
+
+    @classmethod
+    def from_pairs(cls, pairs: PairBatch) -> PackedPairs:
+        """Pack a :class:`PairBatch` of :class:`~rlhf.models.rollout_batch.RolloutBatch` segments.
+
+        Raises:
+            ValueError: segments that are not rollout batches of one length.
+        """
+        first, second = pairs.first, pairs.second
+        if not (isinstance(first, RolloutBatch) and isinstance(second, RolloutBatch)) or (
+            first.observations.shape != second.observations.shape
+        ):
+            raise ValueError("PackedPairs: expected RolloutBatch segments of the same shape")
+        obs = torch.stack([first.observations, second.observations], dim=1).contiguous()
+        final = torch.stack([first.next_observations[:, -1], second.next_observations[:, -1]], dim=1)
+        mask = torch.stack([first.mask, second.mask], dim=1).to(torch.float64)
+        sign = torch.tensor([1.0, -1.0], dtype=torch.float64, device=mask.device).view(1, 2, 1)
+        terminated = [
+            torch.zeros_like(b.mask) if b.terminated is None else b.terminated for b in (first, second)
+        ]
+        return cls(
+            obs,
+            final.contiguous(),
+            torch.stack([first.actions, second.actions], dim=1).contiguous(),
+            mask.contiguous(),
+            (mask * sign).contiguous(),
+            (1.0 - torch.stack(terminated, dim=1)).to(obs.dtype).contiguous(),
+            pairs.labels.to(torch.float64),
+        )
+
+
+@runtime_checkable
+class PackedScores(Protocol):
+    """A model (or ensemble) that scores :class:`PackedPairs` directly."""
+
+    def packed_member_differences(self, pairs: PackedPairs) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(k, N)`` float64 score differences ``score(first) − score(second)`` (``k = 1`` for a
+        single model) and the summed extra loss term ``()``."""
+        ...
+
+
+def packed_transition_differences(g: torch.Tensor, pairs: PackedPairs) -> torch.Tensor:
+    """``(1, N)``: ``Σ_t g(first, t) − Σ_t g(second, t)`` of per-transition scores ``g (N, 2, L)``
+    (in float64; absorbing transitions masked)."""
+    return (g.to(torch.float64) * pairs.signed_mask).sum(dim=(1, 2))[None]
 
 
 def member_differences(score: ScoreModel, pairs: PairBatch) -> tuple[torch.Tensor, torch.Tensor]:
@@ -179,6 +271,19 @@ class BellmanRegretScore(ScoreModel):
         penalty = self.consistency_weight * ((res1 * m1).sum() + (res2 * m2).sum()) / count
         return diff, penalty
 
+    def packed_member_differences(self, pairs: PackedPairs) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`difference_and_penalty` on :class:`PackedPairs`: each network runs once on both segments."""
+        obs, a = pairs.observations, pairs.actions[..., None]
+        r = self.reward.action_scores(obs).gather(-1, a)[..., 0]  # (N, 2, L)
+        q_all = self.q_values(torch.cat([obs, pairs.final_observations[:, :, None]], dim=2))
+        v_all = self._soft_max(q_all)  # (N, 2, L + 1)
+        q = q_all[:, :, :-1].gather(-1, a)[..., 0]
+        target = r + self.gamma * pairs.alive * v_all[..., 1:]
+        diff = packed_transition_differences(target - v_all[..., :-1], pairs)
+        residual = ((q - target) ** 2).to(torch.float64) * pairs.mask
+        penalty = self.consistency_weight * residual.sum() / pairs.mask.sum().clamp(min=1.0)
+        return diff, penalty
+
 
 class ScoreEnsemble(ScoreModel):
     """``k`` score models of one kind; the score is the members' mean, each member fitted on its own loss.
@@ -212,6 +317,17 @@ class ScoreEnsemble(ScoreModel):
     def member_differences(self, pairs: PairBatch) -> tuple[torch.Tensor, torch.Tensor]:
         diffs, penalties = zip(*(member_differences(m, pairs) for m in self._each()))
         return torch.cat(diffs), torch.stack(list(penalties)).sum()
+
+    def packed_member_differences(self, pairs: PackedPairs) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(k, N)`` and the summed penalty (every member must be :class:`PackedScores`)."""
+        diffs, penalties = [], []
+        for m in self._each():
+            if not isinstance(m, PackedScores):
+                raise TypeError(f"ScoreEnsemble: {type(m).__name__} does not score PackedPairs")
+            d, p = m.packed_member_differences(pairs)
+            diffs.append(d)
+            penalties.append(p)
+        return torch.cat(diffs), torch.stack(penalties).sum()
 
     def member_action_scores(self, observations: torch.Tensor) -> torch.Tensor:
         """``(k, ..., A)``: every member's action scores (members must be :class:`ActionHeads`)."""

@@ -191,7 +191,11 @@ def test_greedy_advantage_near_optimal_on_a_grid_evaluated_exactly(grid_prefs) -
 
 def test_regret_learner_reward_and_q_policy_near_optimal(grid_prefs) -> None:  # type: ignore[no-untyped-def]
     env, prefs = grid_prefs
-    learner = NeuralRegretLearner(env.observation_space, env.action_space, gamma=1.0, seed=0, **FAST)
+    # fitted to convergence (early stopping): the 60-epoch cap of FAST left the fit unconverged, and
+    # whether greedy Q then terminated depended on float rounding (it did on 2 of seeds 0–3); with
+    # these settings seeds 0–3 all reach 1.0
+    settings = {**FAST, "n_epochs": 200, "learning_rate": 3e-3}
+    learner = NeuralRegretLearner(env.observation_space, env.action_space, gamma=1.0, seed=0, **settings)
     learner.learn(prefs)
     ev = env.evaluator()
     table = project_policy(learner.greedy_q_policy(), env.state_observations(), 4)
@@ -302,3 +306,27 @@ def test_greedy_policy_meets_sb3_predict_contract() -> None:
     mean, _ = evaluate_policy(policy, venv, n_eval_episodes=10)
     # going right from any start: (goal − steps + 1); the best start is one step away (10), the worst 5
     assert 5.0 <= mean <= 10.0
+
+
+@pytest.mark.parametrize("kind", ["mlp", "bellman", "ensemble"])
+def test_packed_pairs_score_what_the_pair_batch_scores(grid_prefs, kind: str) -> None:  # type: ignore[no-untyped-def]
+    from rlhf.models import MLPScore
+    from rlhf.models.neural import PackedPairs
+
+    env, prefs = grid_prefs
+    encoder = ObservationEncoder.from_space(env.observation_space)
+    pairs = rollout_pairs(prefs, encoder)
+    gen = torch.Generator().manual_seed(5)
+    make = {
+        "mlp": lambda: MLPScore(encoder.dim, 4, (8,), generator=gen, dtype=torch.float32),
+        "bellman": lambda: BellmanRegretScore(encoder.dim, 4, (8,), gamma=0.9, generator=gen),
+    }
+    model = ScoreEnsemble([make["mlp"](), make["mlp"]()]) if kind == "ensemble" else make[kind]()
+    packed = PackedPairs.from_pairs(pairs)
+    diffs, penalty = model.packed_member_differences(packed)
+    expected, expected_penalty = member_differences(model, pairs)
+    torch.testing.assert_close(diffs, expected, rtol=0, atol=1e-12)
+    torch.testing.assert_close(penalty, expected_penalty, rtol=1e-12, atol=1e-12)
+    rows = torch.tensor([5, 0, 17])
+    torch.testing.assert_close(model.packed_member_differences(packed.rows(rows))[0], diffs[:, rows])
+    assert packed.signed_mask[:, 1].le(0).all() and len(packed) == len(prefs)
