@@ -19,7 +19,11 @@ import argparse
 import json
 import os
 import resource
+import statistics
+import subprocess
+import tempfile
 import time
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -67,31 +71,139 @@ def exact_comparison(env: gym.Env, n_pairs: int, seed: int, **learner: Any) -> d
     }
 
 
-def throughput(n_pairs: int, epochs: int, batch_sizes: list[int], threads_list: list[int]) -> dict[str, Any]:
-    """Pair-epochs/s of the partial-return and regret learners (2×64 MLPs, L = 3, no held-out split)."""
+def _pairs_for_throughput(n_pairs: int) -> Any:
     env = gym.make("delivery_env/Delivery-v0", observation="coordinates")
     first, second = collect_pairs(env, None, n_pairs, np.random.default_rng(0), pairing="random")
     prefs = label_pairs(first, second, RegretTeacher(oracle=TabularAdvantageOracle.from_mdp(env.unwrapped)))
-    out: dict[str, Any] = {"n_pairs": len(prefs), "epochs": epochs, "hidden": [64, 64]}
-    for cls in (NeuralRewardLearner, NeuralRegretLearner):
-        for batch_size in batch_sizes:
-            for threads in threads_list:
-                learner = cls(
-                    env.observation_space,
-                    env.action_space,
-                    hidden_sizes=(64, 64),
-                    batch_size=batch_size,
-                    n_epochs=epochs,
-                    validation_fraction=0.0,
-                    num_threads=threads,
-                    device="cpu",
-                )
-                cpu = time.process_time()
-                learner.learn(prefs)
-                cpu = time.process_time() - cpu
-                key = f"{cls.__name__}_batch{batch_size}_threads{threads}"
-                out[key] = round(learner.pair_epochs_per_second_)  # per wall second
-                out[key + "_per_cpu_s"] = round(len(prefs) * learner.epochs_done_ / cpu)
+    return env, prefs
+
+
+def _time_ours(
+    cls: type, env: gym.Env, prefs: Any, hidden: tuple[int, ...], batch: int, threads: int, epochs: int
+) -> tuple[float, float]:
+    """``(wall, CPU)`` seconds of one ``learn`` (``epochs`` epochs, no held-out split)."""
+    learner = cls(
+        env.observation_space,
+        env.action_space,
+        hidden_sizes=hidden,
+        batch_size=batch,
+        n_epochs=epochs,
+        validation_fraction=0.0,
+        num_threads=threads,
+        device="cpu",
+    )
+    wall, cpu = time.perf_counter(), time.process_time()
+    learner.learn(prefs)
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
+class ImitationPeer:
+    """imitation's ``BasicRewardTrainer`` in its own venv: ``benchmarks/peers/imitation_throughput.py
+    --serve`` as a subprocess, timing requests on the pairs written to ``folder``."""
+
+    def __init__(self, python: str, prefs: Any, n_actions: int, folder: Path) -> None:
+        path = folder / "pairs.npz"
+        np.savez(
+            path,
+            first_obs=np.asarray(prefs.first.observations, np.float32),
+            first_acts=np.asarray(prefs.first.actions, np.int64),
+            second_obs=np.asarray(prefs.second.observations, np.float32),
+            second_acts=np.asarray(prefs.second.actions, np.int64),
+            labels=np.asarray(prefs.labels, np.float32),
+            n_actions=np.array(n_actions),
+        )
+        script = Path(__file__).parent / "peers" / "imitation_throughput.py"
+        self.proc = subprocess.Popen(
+            [python, str(script), "--serve", str(path)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        self.ready = self._reply()
+
+    def _reply(self) -> dict[str, Any]:
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        if not line:
+            raise SystemExit(f"imitation peer ended (exit {self.proc.wait()}); see its stderr above")
+        return dict(json.loads(line))
+
+    def time(self, hidden: tuple[int, ...], batch: int, threads: int, epochs: int) -> dict[str, Any]:
+        assert self.proc.stdin is not None
+        request = {"hidden": list(hidden), "batch_size": batch, "threads": threads, "epochs": epochs}
+        self.proc.stdin.write(json.dumps(request) + "\n")
+        self.proc.stdin.flush()
+        return self._reply()
+
+    def close(self) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write("\n")
+        self.proc.stdin.close()
+        self.proc.wait(timeout=60)
+
+
+def throughput(
+    n_pairs: int,
+    epochs: int,
+    batch_sizes: list[int],
+    threads_list: list[int],
+    *,
+    imitation: str | None = None,
+    imitation_epochs: int = 1,
+    rounds: int = 3,
+    hidden: tuple[int, ...] = (64, 64),
+) -> dict[str, Any]:
+    """Pair-epochs/s of the partial-return and regret learners (MLPs of ``hidden``, L = 3, no held-out
+    split) and, with ``imitation`` (the python of imitation's venv), of imitation's reward trainer on
+    the same pairs with the same hidden sizes and batch, timed alternately with ours in ``rounds``
+    rounds (the order reversed every other round); medians per configuration, and the ratio."""
+    env, prefs = _pairs_for_throughput(n_pairs)
+    n = len(prefs)
+    out: dict[str, Any] = {"n_pairs": n, "epochs": epochs, "hidden": list(hidden), "rounds": rounds}
+    out["load_before"] = [round(x, 2) for x in os.getloadavg()]
+    tmp = tempfile.TemporaryDirectory(prefix="neural-throughput-")
+    peer = None
+    if imitation is not None:
+        peer = ImitationPeer(imitation, prefs, int(env.action_space.n), Path(tmp.name))
+        out["imitation"] = peer.ready
+        out["imitation_epochs"] = imitation_epochs
+    configs = [(b, t) for b in batch_sizes for t in threads_list]
+    classes = {"partial_return": NeuralRewardLearner, "regret": NeuralRegretLearner}
+    for cls in classes.values():  # warm-up, untimed (lazy imports, first-call costs)
+        _time_ours(cls, env, prefs, hidden, batch_sizes[0], threads_list[0], 1)
+    times: dict[str, list[tuple[float, float]]] = {}
+    try:
+        for r in range(rounds):
+            for batch, threads in configs if r % 2 == 0 else configs[::-1]:
+                jobs = [("ours_" + name, cls) for name, cls in classes.items()] + [("imitation", None)]
+                for who, cls in jobs if r % 2 == 0 else jobs[::-1]:
+                    key = f"{who}_batch{batch}_threads{threads}"
+                    if cls is not None:
+                        times.setdefault(key, []).append(
+                            _time_ours(cls, env, prefs, hidden, batch, threads, epochs)
+                        )
+                    elif peer is not None:
+                        reply = peer.time(hidden, batch, threads, imitation_epochs)
+                        times.setdefault(key, []).append((reply["wall"], reply["cpu"]))
+                        out["imitation_peak_rss_mib"] = round(reply["peak_rss_mib"], 1)
+    finally:
+        if peer is not None:
+            peer.close()
+        tmp.cleanup()
+    for key, ts in times.items():
+        e = imitation_epochs if key.startswith("imitation") else epochs
+        out[key] = round(n * e / statistics.median(w for w, _ in ts))  # per wall second
+        out[key + "_per_cpu_s"] = round(n * e / statistics.median(c for _, c in ts))
+    if peer is not None:
+        for batch, threads in configs:
+            ours, theirs = (
+                f"ours_partial_return_batch{batch}_threads{threads}",
+                f"imitation_batch{batch}_threads{threads}",
+            )
+            out[f"ratio_batch{batch}_threads{threads}"] = round(out[ours] / out[theirs], 1)
+            out[f"ratio_batch{batch}_threads{threads}_per_cpu_s"] = round(
+                out[ours + "_per_cpu_s"] / out[theirs + "_per_cpu_s"], 1
+            )
     out["peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     return out
 
@@ -107,9 +219,29 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=300)
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[256, 4096], help="throughput")
+    parser.add_argument("--rounds", type=int, default=3, help="throughput: alternating rounds")
+    parser.add_argument(
+        "--imitation",
+        default=None,
+        help="throughput: python of imitation's venv (e.g. /work/venv-imitation/bin/python)",
+    )
+    parser.add_argument(
+        "--imitation-epochs", type=int, default=1, help="throughput: imitation's epochs per timing"
+    )
     args = parser.parse_args()
     if args.what == "throughput":
-        _emit({"what": "throughput", **throughput(args.pairs or 20_000, 5, [256, 4096], args.threads)})
+        record = throughput(
+            args.pairs or 4000,
+            5,
+            args.batch_sizes,
+            args.threads,
+            imitation=args.imitation,
+            imitation_epochs=args.imitation_epochs,
+            rounds=args.rounds,
+            hidden=tuple(args.hidden),
+        )
+        _emit({"what": "throughput", **record})
         return
     if args.what == "delivery":
         env = gym.make("delivery_env/Delivery-v0", observation="coordinates")

@@ -22,6 +22,17 @@ second of process CPU time (``time.process_time``) is printed: on a machine shar
 it approximates what one free core would do (for 1 thread; with 2 threads, spinning OpenMP threads
 burn CPU time too, so that figure is a lower bound). On a machine whose load exceeds its
 cores, 2 torch threads can be much slower than 1 (OpenMP threads wait for each other); both are shown.
+
+``--serve PAIRS.npz``: the timing half of ``python benchmarks/neural.py throughput --imitation PYTHON``
+(the project's benchmark runs this script in imitation's venv as a subprocess, so both trainers are
+timed alternately in one run on the **same** pairs). The file holds ``first_obs`` / ``second_obs``
+``(N, L+1, D)`` float32, ``first_acts`` / ``second_acts`` ``(N, L)`` int64, ``labels`` ``(N,)`` and
+``n_actions``; the pairs become imitation fragments (``TrajectoryWithRew``, rewards 0: the trainer does
+not read them). After an untimed warm-up it prints ``{"ready": ...}``; then every request line on stdin,
+``{"hidden": [64, 64], "batch_size": 256, "epochs": 1, "threads": 1}``, is answered with one JSON line
+``{"wall": s, "cpu": s, "pairs": N, "epochs": E, "peak_rss_mib": ...}`` (``BasicRewardTrainer`` with
+that ``batch_size``, ``BasicRewardNet(hid_sizes=hidden)``, imitation's defaults otherwise). An empty
+line ends it.
 """
 
 from __future__ import annotations
@@ -34,6 +45,8 @@ import statistics
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
 
 os.environ.setdefault("TQDM_DISABLE", "1")  # the trainer's progress bar would dominate the log
 
@@ -88,7 +101,12 @@ def make_dataset(env_id: str, n_pairs: int, length: int, seed: int) -> tuple[pc.
 
 
 def time_trainer(
-    dataset: pc.PreferenceDataset, env: gym.Env, hidden: tuple[int, ...], epochs: int, seed: int
+    dataset: pc.PreferenceDataset,
+    env: gym.Env,
+    hidden: tuple[int, ...],
+    epochs: int,
+    seed: int,
+    batch_size: int = 32,
 ) -> tuple[float, float]:
     """``(wall seconds, process CPU seconds)`` of one ``trainer.train`` call."""
     torch.manual_seed(seed)
@@ -97,6 +115,7 @@ def time_trainer(
         pc.PreferenceModel(net),
         pc.CrossEntropyRewardLoss(),
         rng=np.random.default_rng(seed),
+        batch_size=batch_size,
         custom_logger=imit_logger.configure(format_strs=[]),
     )
     start, cpu = time.perf_counter(), time.process_time()
@@ -109,6 +128,56 @@ def small(dataset: pc.PreferenceDataset, n: int = 64) -> pc.PreferenceDataset:
     out = pc.PreferenceDataset()
     out.push(list(zip(first, second)), np.asarray(prefs, dtype=np.float32))
     return out
+
+
+def fragments_from_file(path: Path) -> tuple[pc.PreferenceDataset, gym.spaces.Box, gym.spaces.Discrete]:
+    """The pairs of a ``--serve`` file as imitation's ``PreferenceDataset`` (and the spaces)."""
+    with np.load(path, allow_pickle=False) as f:
+        arrays = {
+            k: f[k] for k in ("first_obs", "first_acts", "second_obs", "second_acts", "labels", "n_actions")
+        }
+    n, length1, dim = arrays["first_obs"].shape
+
+    def frag(obs: np.ndarray, acts: np.ndarray) -> types.TrajectoryWithRew:
+        return types.TrajectoryWithRew(
+            obs=obs.astype(np.float32), acts=acts.astype(np.int64), infos=None, terminal=False,
+            rews=np.zeros(length1 - 1, dtype=np.float32),
+        )  # fmt: skip
+
+    pairs = [
+        (frag(arrays["first_obs"][i], arrays["first_acts"][i]), frag(arrays["second_obs"][i], arrays["second_acts"][i]))
+        for i in range(n)
+    ]  # fmt: skip
+    dataset = pc.PreferenceDataset()
+    dataset.push(pairs, arrays["labels"].astype(np.float32))
+    obs_space = gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32)
+    return dataset, obs_space, gym.spaces.Discrete(int(arrays["n_actions"]))
+
+
+def serve(path: Path) -> int:
+    dataset, obs_space, act_space = fragments_from_file(path)
+    env: Any = SimpleNamespace(observation_space=obs_space, action_space=act_space)  # all time_trainer reads
+    torch.set_num_threads(1)
+    time_trainer(small(dataset), env, (64, 64), 1, 0)  # warm-up, untimed
+    print(json.dumps({"ready": True, "pairs": len(dataset), "imitation": __import__("imitation").__version__,
+                      "torch": torch.__version__}), flush=True)  # fmt: skip
+    for line in sys.stdin:
+        if not line.strip():
+            break
+        req = json.loads(line)
+        torch.set_num_threads(int(req["threads"]))
+        wall, cpu = time_trainer(
+            dataset, env, tuple(req["hidden"]), int(req["epochs"]), 0, batch_size=int(req["batch_size"])
+        )
+        reply = {
+            "wall": wall,
+            "cpu": cpu,
+            "pairs": len(dataset),
+            "epochs": int(req["epochs"]),
+            "peak_rss_mib": rss_mib(),
+        }
+        print(json.dumps(reply), flush=True)
+    return 0
 
 
 def rss_mib() -> float:
@@ -125,7 +194,10 @@ def main() -> int:
     parser.add_argument("--threads", type=int, nargs="+", default=[2, 1], help="torch.set_num_threads values")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    parser.add_argument("--serve", type=Path, default=None, help="time requests on these pairs (see above)")
     args = parser.parse_args()
+    if args.serve is not None:
+        return serve(args.serve)
     if min(args.pairs, args.epochs, args.rounds, *args.threads, *args.lengths) < 1:
         print(
             "imitation_throughput: --pairs, --lengths, --epochs, --rounds, --threads must be >= 1",
