@@ -4,6 +4,8 @@
     python benchmarks/neural.py delivery      # delivery task, coordinates, 10,000 noiseless regret pairs, 5 seeds
     python benchmarks/neural.py board         # a 30×30 random board, ≤ 30,000 pairs
     python benchmarks/neural.py throughput    # pair-epochs/s of a 2×64 MLP (+ peak memory)
+    python benchmarks/neural.py throughput --imitation /work/venv-imitation/bin/python --threads 1 2
+        # ... and imitation's reward trainer on the same pairs, alternately, with the ratio
 
 ``delivery`` and ``board``: per seed, pairs from rollouts of the random policy (same-start), labelled by
 the exact-A* regret teacher, then the neural greedy Â* (coordinates, optional Fourier features) and,
@@ -11,6 +13,16 @@ on the same pairs, the tabular :class:`rlhf.learners.AdvantageLearner` (a free (
 evaluated exactly (scaled return, SPEC §5). The classic-control table comes from
 ``python train.py neural --env ID --seeds 0 1 2 ...`` (see docs/neural.md). Prints one JSON line per
 measurement, with the load average.
+
+``throughput``: ``--pairs`` (default 4,000) delivery pairs (L = 3, random pairing, coordinates without
+Fourier features), 5 epochs per timed ``learn`` of :class:`NeuralRewardLearner` and
+:class:`NeuralRegretLearner` (no held-out split) for every ``--batch-sizes`` × ``--threads``; with
+``--imitation PY``, ``benchmarks/peers/imitation_throughput.py --serve`` runs in that python (imitation's
+venv) and times ``BasicRewardTrainer`` (``--imitation-epochs`` epochs, ``BasicRewardNet`` with the same
+``--hidden`` sizes, the same batch size and torch threads) on the same pairs, written to a temporary
+``.npz``. Each round times every configuration, ours and imitation's in turn, the order reversed every
+other round; medians over ``--rounds``; pair-epochs per wall second and per CPU second of the timing
+process; ``ratio_*`` = ours (partial return, the same task as imitation's trainer) / imitation's.
 """
 
 from __future__ import annotations
