@@ -1,5 +1,8 @@
 """``python train.py online``: the online preference loop, query selectors × preference models, several
-seeds, curves of true (scaled) return against queries used (issue 11; :mod:`rlhf.experiments.online`).
+seeds, curves of true return against queries used (issue 11). A tabular env (the delivery task) runs
+:mod:`rlhf.experiments.online` (tabular learners, exact scaled return); any other env with discrete
+actions (CartPole-v1, Acrobot-v1) runs :mod:`rlhf.experiments.online_env` (neural ensembles, an SB3
+agent trained each round on the learned reward, true episode return).
 
 Outputs in ``--out``: ``config.json``, ``results.json`` (``{"env", "queries", "methods": {name:
 {"true_return", "true_return_std", "curve"}}}``, true return = exact scaled return), ``curves.json``
@@ -16,9 +19,15 @@ from typing import Literal
 
 import delivery_env  # noqa: F401  (registers the delivery_env/* ids)
 from rlhf.experiments.online import DEFAULT_METHODS, OnlineSettings, run_online
+from rlhf.experiments.online_env import ENV_DEFAULT_METHODS, EnvOnlineSettings, is_tabular_env, run_env_online
 from rlhf_commands._flags import pick
 
 QUICK_METHODS: tuple[str, ...] = ("uniform_partial_return", "regret_aware_regret", "greedy_advantage_uniform")
+ENV_QUICK: dict[str, object] = {
+    "queries": 24, "n_rounds": 3, "n_members": 2, "agent_steps": 512, "eval_episodes": 2,
+    "first_round_epochs": 30, "epochs_per_round": 10, "oracle_timesteps": 2000,
+}  # fmt: skip
+"""``--quick`` on a non-tabular env: a DQN oracle of 2,000 steps (poor, but it labels), 3 short rounds."""
 
 
 @dataclass
@@ -27,7 +36,8 @@ class Args:
     greedy Â*), true scaled return against queries used."""
 
     env: str = "delivery_env/Delivery-v0"
-    """A tabular Gymnasium env id with exact evaluation (the delivery task by default)."""
+    """A Gymnasium env id: a tabular one with exact evaluation (the delivery task, default) or any env
+    with discrete actions and Box/Discrete observations (CartPole-v1, Acrobot-v1)."""
     queries: int | None = None
     """Total queries asked of the teacher per loop (default 200; 24 with --quick)."""
     out: Path | None = None
@@ -41,16 +51,55 @@ class Args:
     teacher: Literal["regret", "partial_return"] = "regret"
     """The synthetic teacher (noiseless)."""
     n_rounds: int | None = None
-    """Rounds of the query schedule (default 8; 3 with --quick)."""
+    """Rounds of the query schedule (default 8, 6 on a non-tabular env; 3 with --quick)."""
     n_members: int | None = None
-    """Ensemble members (default 4; 2 with --quick)."""
+    """Ensemble members (default 4, 3 on a non-tabular env; 2 with --quick)."""
+    oracle: Path | None = None
+    """Non-tabular env: the regret teacher's oracle folder (peers.q_mlp arrays or a train_dqn_oracle
+    folder); default: a DQN trained once into OUT/oracle."""
+    agent: Literal["ppo", "dqn"] = "ppo"
+    """Non-tabular env: the SB3 agent trained each round on the learned reward."""
+    agent_steps: int | None = None
+    """Non-tabular env: agent env steps per round (default 3000; 512 with --quick)."""
+    eval_episodes: int | None = None
+    """Non-tabular env: episodes of each true-return evaluation (default 10; 2 with --quick)."""
+    initial_fraction: float | None = None
+    """Share of the queries asked in round 0 (default 0.25, 0.1 on a non-tabular env)."""
     verbose: bool = False
     """Print every round."""
     quick: bool = False
     """A small version for tests and CI."""
 
 
+def run_env(args: Args) -> int:
+    given = {
+        "queries": args.queries, "n_rounds": args.n_rounds, "n_members": args.n_members,
+        "agent_steps": args.agent_steps, "eval_episodes": args.eval_episodes,
+        "initial_fraction": args.initial_fraction,
+    }  # fmt: skip
+    values = {**(ENV_QUICK if args.quick else {"queries": 200}), **{k: v for k, v in given.items() if v is not None}}
+    settings = EnvOnlineSettings(
+        env_id=args.env,
+        seeds=tuple(range(args.seed, args.seed + pick(args.seeds, args.quick, default=3, quick_default=1))),
+        methods=tuple(args.methods) if args.methods else (QUICK_METHODS if args.quick else ENV_DEFAULT_METHODS),
+        teacher=args.teacher,
+        oracle_dir=None if args.oracle is None else str(args.oracle),
+        agent=args.agent,
+        **values,  # type: ignore[arg-type]
+    )
+    out = args.out or Path("runs/online-env-quick" if args.quick else "runs/online-env")
+    results = run_env_online(settings, out, verbose=int(args.verbose), progress=print)
+    width = max(len(m) for m in results["methods"])
+    for name, row in results["methods"].items():
+        print(f"{name:<{width}}  true return {row['true_return']:.1f} ± {row['true_return_std']:.1f}")
+    print(f"oracle {results['oracle_return']:.1f}, random {results['random_return']:.1f}")
+    print(f"wrote {out / 'results.json'} and {out / 'curves.png'}")
+    return 0
+
+
 def run(args: Args) -> int:
+    if not is_tabular_env(args.env):
+        return run_env(args)
     quick = args.quick
     settings = OnlineSettings(
         env_id=args.env,
@@ -60,6 +109,7 @@ def run(args: Args) -> int:
         teacher=args.teacher,
         n_rounds=pick(args.n_rounds, quick, default=8, quick_default=3),
         n_members=pick(args.n_members, quick, default=4, quick_default=2),
+        **({} if args.initial_fraction is None else {"initial_fraction": args.initial_fraction}),
         **({"first_round_steps": 200} if quick else {}),
     )
     out = args.out or Path("runs/online-quick" if quick else "runs/online")

@@ -257,19 +257,30 @@ def aggregate(env_id: str, queries: int, per_seed: dict[str, list[dict[str, Any]
     return {"env": env_id, "queries": int(queries), "methods": methods}
 
 
-def plot_curves(per_seed: dict[str, list[dict[str, Any]]], path: Path, title: str) -> Path:
-    """Mean scaled return against queries used, with a band of ± one standard deviation over seeds."""
+def plot_curves(
+    per_seed: dict[str, list[dict[str, Any]]],
+    path: Path,
+    title: str,
+    *,
+    clip: tuple[float, float] | None = (-1.0, 1.0),
+    threshold: tuple[float, str] = (0.9, "near-optimal (0.9)"),
+    ylabel: str = "scaled return (true reward, exact; clipped to [−1, 1])",
+) -> Path:
+    """Mean return against queries used, with a band of ± one standard deviation over seeds (scaled
+    returns clipped to ``clip`` by default; ``threshold`` drawn as a dotted line)."""
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(9, 5))
     for method, runs in per_seed.items():
-        values = np.clip(np.array([[v for _, v in r["curve"]] for r in runs], dtype=np.float64), -1, 1)
+        values = np.array([[v for _, v in r["curve"]] for r in runs], dtype=np.float64)
+        if clip is not None:
+            values = np.clip(values, *clip)
         x = np.array([q for q, _ in runs[0]["curve"]], dtype=np.float64)
         mean, std = values.mean(axis=0), values.std(axis=0)
         (line,) = ax.plot(x, mean, marker=".", label=f"{method} (n={len(runs)})")
         ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.15)
-    ax.axhline(0.9, color="gray", linestyle=":", linewidth=1, label="near-optimal (0.9)")
+    ax.axhline(threshold[0], color="gray", linestyle=":", linewidth=1, label=threshold[1])
     ax.set_xlabel("queries used")
-    ax.set_ylabel("scaled return (true reward, exact; clipped to [−1, 1])")
+    ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(True, alpha=0.3)
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
