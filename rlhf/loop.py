@@ -148,7 +148,8 @@ def query_schedule(
 
 @dataclass(frozen=True)
 class RoundRecord:
-    """What one round did (times in seconds, this process's wall clock)."""
+    """What one round did (times in seconds: ``*_seconds`` this process's wall clock, ``*_cpu_seconds``
+    its CPU time)."""
 
     round: int
     queries_asked: int
@@ -163,6 +164,10 @@ class RoundRecord:
     select_seconds: float
     update_seconds: float
     agent_seconds: float
+    select_cpu_seconds: float = 0.0
+    """CPU time of this process (``time.process_time``, all its threads) in selection."""
+    update_cpu_seconds: float = 0.0
+    agent_cpu_seconds: float = 0.0
 
 
 def pairs_digest(first: RolloutSegments, second: RolloutSegments) -> str:
@@ -386,6 +391,7 @@ class OnlineLoop:
 
     def _round(self, i: int, n_i: int) -> RoundRecord:
         rng = np.random.default_rng([self.seed, i, 0])
+        c = [time.process_time()]
         t0 = time.perf_counter()
         policy = None if i == 0 else self.agent.policy()
         first, second = collect_pairs(
@@ -398,26 +404,31 @@ class OnlineLoop:
             epsilon=0.0 if policy is None else self.epsilon,
         )
         t1 = time.perf_counter()
+        c.append(time.process_time())
         selector = self.selector if i > 0 or self.active_first_round else UniformSelector()
         idx = selector.select(first, second, n_i, rng, self.model) if n_i else np.zeros(0, np.int64)
         q1, q2 = first[idx], second[idx]
         t2 = time.perf_counter()
+        c.append(time.process_time())
         labels, replayed = self._ask(i, q1, q2)
         keep = ~np.isnan(labels)
         self._parts.append(RolloutPreferences(q1[keep], q2[keep], labels[keep]))
         self.num_timesteps += len(idx)
         t3 = time.perf_counter()
+        c.append(time.process_time())
         self.preferences = _join(self._parts)
         if self.run_dir is not None and len(self.preferences):
             self.preferences.save(self.run_dir / "preferences.npz")
         self.model.update(self.preferences, rng, first_round=i == 0)
         t4 = time.perf_counter()
+        c.append(time.process_time())
         self.agent.improve(self.model, self.agent_steps)
         t5 = time.perf_counter()
+        c.append(time.process_time())
         value = None if self.evaluate is None else float(self.evaluate(self.agent.policy()))
         return RoundRecord(
             i, len(idx), self.num_timesteps, len(self.preferences), replayed, value,
-            t1 - t0, t2 - t1, t4 - t3, t5 - t4,
+            t1 - t0, t2 - t1, t4 - t3, t5 - t4, c[2] - c[1], c[4] - c[3], c[5] - c[4],
         )  # fmt: skip
 
     def _record(self, r: RoundRecord) -> None:
@@ -430,6 +441,8 @@ class OnlineLoop:
             log.record("eval/true_return", r.true_return)
         for key in ("collect", "select", "update", "agent"):
             log.record(f"time/{key}_seconds", getattr(r, f"{key}_seconds"))
+        for key in ("select", "update", "agent"):
+            log.record(f"time/{key}_cpu_seconds", getattr(r, f"{key}_cpu_seconds"))
         log.dump(step=r.queries_used)
 
     def records(self) -> list[dict[str, Any]]:

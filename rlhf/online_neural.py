@@ -37,8 +37,9 @@ from numpy.typing import NDArray
 
 from rlhf.learners.neural import GreedyActionPolicy, NeuralLearner, NeuralRegretLearner, NeuralRewardLearner
 from rlhf.loop import OnlineRewardModel
+from rlhf.models.batch import SegmentBatch
 from rlhf.models.neural import ActionHeads, ScoreEnsemble, member_differences
-from rlhf.models.rollout_batch import RolloutBatch, rollout_pairs
+from rlhf.models.rollout_batch import rollout_pairs
 from rlhf.queries import LOGIT_MODELS, LogitModel
 from rlhf.rollouts import PolicyPredictor, RolloutPreferences, RolloutSegments
 from rlhf.wrappers import ActionValueReward, ActionValues, LearnedRewardVecEnv
@@ -70,7 +71,10 @@ class NeuralEnsemble:
     ) -> None:
         if not isinstance(learner, NeuralLearner):
             raise TypeError(f"NeuralEnsemble: expected a NeuralLearner, got {type(learner).__name__}")
-        for name, value in (("first_round_epochs", first_round_epochs), ("epochs_per_round", epochs_per_round)):
+        for name, value in (
+            ("first_round_epochs", first_round_epochs),
+            ("epochs_per_round", epochs_per_round),
+        ):
             if value is not None and value < 1:
                 raise ValueError(f"NeuralEnsemble: {name} must be >= 1 or None, got {value}")
         self.learner = learner
@@ -108,7 +112,9 @@ class NeuralEnsemble:
         n = len(first)
         if n == 0:
             return np.zeros((learner.n_members, 0))
-        pairs = rollout_pairs(RolloutPreferences(first, second, np.full(n, 0.5)), learner.encoder, learner.device)
+        pairs = rollout_pairs(
+            RolloutPreferences(first, second, np.full(n, 0.5)), learner.encoder, learner.device
+        )
         with torch.no_grad():
             if model == "partial_return" and isinstance(learner, NeuralRegretLearner):
                 diffs = _reward_sums(learner.model, pairs.first) - _reward_sums(learner.model, pairs.second)
@@ -126,7 +132,7 @@ class NeuralEnsemble:
         return GreedyActionPolicy(self.learner)
 
 
-def _reward_sums(score: Any, batch: RolloutBatch) -> torch.Tensor:
+def _reward_sums(score: Any, batch: SegmentBatch) -> torch.Tensor:
     """``(k, N)``: every member's ``Σ_t r̂(o_t, a_t)`` over unmasked transitions (its action heads)."""
     members = list(score.members) if isinstance(score, ScoreEnsemble) else [score]
     out = []
@@ -146,7 +152,9 @@ def _reward_source(model: OnlineRewardModel, who: str) -> ActionValues:
 class _ZeroReward:
     """The reward before the first update (the agent is not trained on it)."""
 
-    def __call__(self, observations: Any, actions: Any, next_observations: Any, dones: Any) -> NDArray[np.float64]:
+    def __call__(
+        self, observations: Any, actions: Any, next_observations: Any, dones: Any
+    ) -> NDArray[np.float64]:
         return np.zeros(np.asarray(actions).reshape(-1).shape[0])
 
 
@@ -200,7 +208,9 @@ class GreedyNeuralAgent:
 
     def improve(self, model: OnlineRewardModel, n_steps: int) -> None:
         if not isinstance(model, GreedyBelief):
-            raise TypeError(f"GreedyNeuralAgent: needs a model with greedy_policy(), got {type(model).__name__}")
+            raise TypeError(
+                f"GreedyNeuralAgent: needs a model with greedy_policy(), got {type(model).__name__}"
+            )
         self._policy = model.greedy_policy()
 
     def policy(self) -> PolicyPredictor:

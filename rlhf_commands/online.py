@@ -77,11 +77,16 @@ def run_env(args: Args) -> int:
         "agent_steps": args.agent_steps, "eval_episodes": args.eval_episodes,
         "initial_fraction": args.initial_fraction,
     }  # fmt: skip
-    values = {**(ENV_QUICK if args.quick else {"queries": 200}), **{k: v for k, v in given.items() if v is not None}}
+    values = {
+        **(ENV_QUICK if args.quick else {"queries": 200}),
+        **{k: v for k, v in given.items() if v is not None},
+    }
     settings = EnvOnlineSettings(
         env_id=args.env,
         seeds=tuple(range(args.seed, args.seed + pick(args.seeds, args.quick, default=3, quick_default=1))),
-        methods=tuple(args.methods) if args.methods else (QUICK_METHODS if args.quick else ENV_DEFAULT_METHODS),
+        methods=tuple(args.methods)
+        if args.methods
+        else (QUICK_METHODS if args.quick else ENV_DEFAULT_METHODS),
         teacher=args.teacher,
         oracle_dir=None if args.oracle is None else str(args.oracle),
         agent=args.agent,

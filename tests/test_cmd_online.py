@@ -60,7 +60,10 @@ def test_rerun_reuses_every_loop_and_refuses_other_flags(quick_run, capsys) -> N
         (["--queries", "0"], "--queries: expected an integer >= 1"),
         (["--seeds", "0"], "--seeds: expected at least one seed"),
         (["--env", "Pendulum-v1"], "expected a Discrete action space"),
-        (["--env", "CartPole-v1", "--methods", "regret_aware_partial_return"], "regret-aware selection needs"),
+        (
+            ["--env", "CartPole-v1", "--methods", "regret_aware_partial_return"],
+            "regret-aware selection needs",
+        ),
         (["--env", "CartPole-v1", "--oracle", "/nonexistent/oracle"], "no oracle.json"),
         (["--env", "NoSuchEnv-v0"], "--env:"),
     ],

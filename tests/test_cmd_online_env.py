@@ -28,7 +28,14 @@ def write_balance_oracle(folder: Path) -> Path:
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[int, Path, list[str]]:
     root = tmp_path_factory.mktemp("online_env")
-    argv = ["online", "--quick", "--env", "CartPole-v1", "--oracle", str(write_balance_oracle(root / "oracle"))]
+    argv = [
+        "online",
+        "--quick",
+        "--env",
+        "CartPole-v1",
+        "--oracle",
+        str(write_balance_oracle(root / "oracle")),
+    ]
     return train.main([*argv, "--out", str(root / "run")]), root / "run", argv
 
 
@@ -39,7 +46,11 @@ def test_quick_cartpole_writes_the_schema(quick_run: tuple[int, Path, list[str]]
         assert (out / name).stat().st_size > 0, name
     results = json.loads((out / "results.json").read_text())
     assert results["env"] == "CartPole-v1" and results["queries"] == 24
-    assert list(results["methods"]) == ["uniform_partial_return", "regret_aware_regret", "greedy_advantage_uniform"]
+    assert list(results["methods"]) == [
+        "uniform_partial_return",
+        "regret_aware_regret",
+        "greedy_advantage_uniform",
+    ]
     assert results["oracle_return"] > results["threshold_90"] > results["random_return"] > 0
     used = np.cumsum(query_schedule(24, 3, initial_fraction=0.1)).tolist()
     for row in results["methods"].values():
@@ -54,7 +65,9 @@ def test_quick_cartpole_writes_the_schema(quick_run: tuple[int, Path, list[str]]
     assert "eval/true_return" in header and "time/agent_seconds" in header
 
 
-def test_rerun_reuses_the_loops_and_refuses_other_flags(quick_run: tuple[int, Path, list[str]], capsys) -> None:
+def test_rerun_reuses_the_loops_and_refuses_other_flags(
+    quick_run: tuple[int, Path, list[str]], capsys
+) -> None:
     _, out, argv = quick_run
     before = (out / "results.json").read_bytes()
     assert train.main([*argv, "--out", str(out)]) == 0

@@ -138,7 +138,9 @@ class EnvOnlineSettings:
                 "epochs_per_round", "n_envs", "eval_episodes")  # fmt: skip
         for name in ints:
             if int(getattr(self, name)) < 1:
-                raise ValueError(f"--{name.replace('_', '-')}: expected an integer >= 1, got {getattr(self, name)}")
+                raise ValueError(
+                    f"--{name.replace('_', '-')}: expected an integer >= 1, got {getattr(self, name)}"
+                )
         if not self.seeds:
             raise ValueError("--seeds: expected at least one seed")
         if self.agent_steps < 0:
@@ -254,7 +256,9 @@ def _oracle(s: EnvOnlineSettings, env: gym.Env[Any, Any], out: Path) -> Advantag
     if s.oracle_dir is not None:
         return load_advantage_oracle(s.oracle_dir, env)
     hyper = None
-    if s.oracle_timesteps is not None and s.env_id in DQN_HYPERPARAMETERS:  # a short budget starts learning early
+    if (
+        s.oracle_timesteps is not None and s.env_id in DQN_HYPERPARAMETERS
+    ):  # a short budget starts learning early
         hyper = {k: v for k, v in DQN_HYPERPARAMETERS[s.env_id].items() if k != "n_timesteps"}
         hyper["learning_starts"] = min(int(hyper.get("learning_starts", 0)), s.oracle_timesteps // 2)
     return train_dqn_oracle(
@@ -276,7 +280,9 @@ def rollout_return(env_id: str, policy: PolicyPredictor | None, episodes: int, s
         obs, _ = env.reset(seed=EVAL_SEED + i)
         total, done = 0.0, False
         while not done:
-            action = env.action_space.sample() if policy is None else policy.predict(obs, deterministic=True)[0]
+            action = (
+                env.action_space.sample() if policy is None else policy.predict(obs, deterministic=True)[0]
+            )
             obs, r, term, trunc, _ = env.step(int(np.asarray(action).reshape(())))
             total += float(r)
             done = bool(term or trunc)
@@ -285,7 +291,12 @@ def rollout_return(env_id: str, policy: PolicyPredictor | None, episodes: int, s
 
 
 def _learner(model: str, env: gym.Env[Any, Any], s: EnvOnlineSettings, seed: int) -> NeuralLearner:
-    kw: dict[str, Any] = {"hidden_sizes": s.hidden_sizes, "n_members": s.n_members, "seed": seed, "device": "cpu"}
+    kw: dict[str, Any] = {
+        "hidden_sizes": s.hidden_sizes,
+        "n_members": s.n_members,
+        "seed": seed,
+        "device": "cpu",
+    }
     if model == "partial_return":
         return NeuralRewardLearner(env.observation_space, env.action_space, **kw)
     if model == "regret":
@@ -308,7 +319,12 @@ def _agent(model: str, s: EnvOnlineSettings, seed: int) -> ImprovableAgent:
 
 
 def run_env_method_seed(
-    s: EnvOnlineSettings, method: str, seed: int, folder: Path, oracle: AdvantageOracle | None, verbose: int = 0
+    s: EnvOnlineSettings,
+    method: str,
+    seed: int,
+    folder: Path,
+    oracle: AdvantageOracle | None,
+    verbose: int = 0,
 ) -> dict[str, Any]:
     """One loop: curve, per-round records, wall and CPU seconds; cached in ``folder/result.json``."""
     key = {"version": RESULT_VERSION, "settings": _jsonable(s), "method": method, "seed": seed}
@@ -363,7 +379,9 @@ def _first_reaching(curve: Sequence[Sequence[float]], threshold: float) -> int |
     return next((int(q) for q, v in curve if v >= threshold), None)
 
 
-def _summary(s: EnvOnlineSettings, per_seed: dict[str, list[dict[str, Any]]], refs: dict[str, float]) -> dict[str, Any]:
+def _summary(
+    s: EnvOnlineSettings, per_seed: dict[str, list[dict[str, Any]]], refs: dict[str, float]
+) -> dict[str, Any]:
     results = aggregate(s.env_id, s.queries, per_seed)
     for method, runs in per_seed.items():
         results["methods"][method].update(
@@ -401,11 +419,15 @@ def run_env_online(
         if stored.is_file():
             old = read_json(stored)
             if isinstance(old, dict) and old.get("settings") not in (None, config["settings"]):
-                raise ValueError(f"--out {out}: holds a run with other settings; use another --out or the same flags")
+                raise ValueError(
+                    f"--out {out}: holds a run with other settings; use another --out or the same flags"
+                )
         rf.write_config(config)
         oracle = _oracle(s, env, out)
         if not isinstance(oracle, PolicyPredictor):
-            raise ValueError(f"the oracle {type(oracle).__name__} has no predict(); it cannot set the 90 % mark")
+            raise ValueError(
+                f"the oracle {type(oracle).__name__} has no predict(); it cannot set the 90 % mark"
+            )
         r_oracle = rollout_return(s.env_id, oracle, s.eval_episodes)
         r_random = rollout_return(s.env_id, None, s.eval_episodes, seed=12345)
         refs = {"oracle_return": r_oracle, "random_return": r_random,
@@ -414,10 +436,14 @@ def run_env_online(
         for method in s.methods:
             for seed in s.seeds:
                 folder = out / "loops" / method / f"seed_{seed}"
-                res = run_env_method_seed(s, method, seed, folder, oracle if s.teacher == "regret" else None, verbose)
+                res = run_env_method_seed(
+                    s, method, seed, folder, oracle if s.teacher == "regret" else None, verbose
+                )
                 per_seed.setdefault(method, []).append(res)
                 if progress is not None:
-                    progress(f"{method} seed {seed}: final true return {res['curve'][-1][1]:.1f} ({res['wall_seconds']:.0f} s)")
+                    progress(
+                        f"{method} seed {seed}: final true return {res['curve'][-1][1]:.1f} ({res['wall_seconds']:.0f} s)"
+                    )
         results = _summary(s, per_seed, refs)
         write_json(out / "results.json", results)
         write_json(out / "curves.json", {m: {"seeds": list(s.seeds), "runs": r} for m, r in per_seed.items()})

@@ -57,13 +57,15 @@ def test_balance_oracle_is_an_oracle_and_a_good_policy(oracle: Any, pairs: Any) 
     assert adv.shape == (120, 3) and adv.max() <= 0.0
     o = pairs[0].observations[:, 0]
     q = o[:, 2:] @ BALANCE_W[2:]
-    expected = np.where(pairs[0].absorbing[:, 0], 0.0, (q - q.max(1, keepdims=True))[np.arange(120), pairs[0].actions[:, 0]])
+    expected = np.where(
+        pairs[0].absorbing[:, 0], 0.0, (q - q.max(1, keepdims=True))[np.arange(120), pairs[0].actions[:, 0]]
+    )
     np.testing.assert_allclose(adv[:, 0], expected, atol=1e-6)
     assert rollout_return("CartPole-v1", oracle, 2) > 150 > rollout_return("CartPole-v1", None, 2)
 
 
 def test_oracle_folder_refusals(tmp_path: Path, cartpole: gym.Env[Any, Any]) -> None:
-    with pytest.raises(ValueError, match="no oracle.json"):
+    with pytest.raises(ValueError, match=r"no oracle\.json"):
         load_advantage_oracle(tmp_path, cartpole)
     folder = write_balance_oracle(tmp_path / "o")
     write_npz(folder / "q_net.npz", w0=np.zeros((3, 2), np.float32), b0=np.zeros(2, np.float32))
@@ -71,7 +73,9 @@ def test_oracle_folder_refusals(tmp_path: Path, cartpole: gym.Env[Any, Any]) -> 
         load_advantage_oracle(folder, cartpole)
 
 
-def _fitted(kind: type, cartpole: gym.Env[Any, Any], oracle: Any, pairs: Any, members: int = 3) -> NeuralEnsemble:
+def _fitted(
+    kind: type, cartpole: gym.Env[Any, Any], oracle: Any, pairs: Any, members: int = 3
+) -> NeuralEnsemble:
     learner = kind(cartpole.observation_space, cartpole.action_space, n_members=members, seed=1, n_epochs=20)
     model = NeuralEnsemble(learner)
     labels = RegretTeacher(oracle=oracle)(*pairs)
@@ -115,7 +119,9 @@ def test_regret_learner_reads_both_models_and_one_member_has_no_information(
     partial = model.member_logits(first, second, "partial_return")
     assert partial.shape == regret.shape and not np.allclose(partial, regret)
     single = _fitted(NeuralAdvantageLearner, cartpole, oracle, pairs, members=1)
-    np.testing.assert_allclose(mutual_information(single.member_logits(first, second, "regret")), 0, atol=1e-12)
+    np.testing.assert_allclose(
+        mutual_information(single.member_logits(first, second, "regret")), 0, atol=1e-12
+    )
 
 
 def test_updates_are_warm_started_and_fit_the_labels(cartpole: Any, oracle: Any, pairs: Any) -> None:
@@ -150,7 +156,9 @@ def test_greedy_agent_and_refusals(cartpole: Any) -> None:
 
 
 def _loop(cartpole: Any, oracle: Any, run_dir: Path | None, agent: Any, teacher: Any = None) -> OnlineLoop:
-    learner = NeuralRegretLearner(cartpole.observation_space, cartpole.action_space, n_members=2, seed=0, n_epochs=15)
+    learner = NeuralRegretLearner(
+        cartpole.observation_space, cartpole.action_space, n_members=2, seed=0, n_epochs=15
+    )
     return OnlineLoop(
         gym.make("CartPole-v1"), teacher or RegretTeacher(oracle=oracle), NeuralEnsemble(learner), agent,
         make_selector("regret_aware"), n_rounds=3, initial_fraction=0.2, pairing="random", agent_steps=256,
