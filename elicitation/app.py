@@ -5,7 +5,8 @@ Participant flow (HTML, works without JavaScript)::
     GET  /                          welcome page, "Start" → POST /start
     POST /start                     new participant (random token) → /p/<token>/instructions
     GET  /p/<token>/instructions    the task and its money rules, and the condition's numbers
-    GET  /p/<token>                 the comprehension check, the next pair, or the end page
+    GET  /p/<token>                 the comprehension check, the next pair, the end page, or (in a
+                                    queue study, while the loop has no pair open) a page that waits
     POST /p/<token>/check           grade the check
     POST /p/<token>/answer          store one answer (form fields pair, choice, response_ms)
 
@@ -13,6 +14,7 @@ JSON API (the same rules; used by scripted clients and the load test)::
 
     POST /api/participants          {"external_id"?} → 201 {"participant", "condition", "pairs", …}
     GET  /api/participants/<token>  the participant's pairs and answers so far
+    GET  /api/participants/<token>/next  the pair to answer now: its id and the left/right segments
     POST /api/answers               {"participant", "pair", "choice", "response_ms"?} → 201
 
 Researcher pages, behind the start-up token (``?token=`` or ``Authorization: Bearer``)::
@@ -58,7 +60,8 @@ from elicitation.conditions import (
     plain_money,
 )
 from elicitation.links import ExportLinks
-from elicitation.pairs import PairPool
+from elicitation.pairs import PairPool, PairSource
+from elicitation.queue import QueuePairs, next_pair, queue_config, queue_summary
 from elicitation.ratelimit import RateLimiter, retry_after_header
 from elicitation.server import redact
 from elicitation.store import Refused
@@ -122,7 +125,7 @@ class Study:
     """What one running app serves (kept in ``app.extensions["elicitation"]``)."""
 
     db_path: Path
-    pool: PairPool
+    pool: PairSource
     conditions: tuple[str, ...]
     token: str
     n_pairs: int
@@ -133,11 +136,14 @@ class Study:
     """One code for everyone (a platform's study code); ``None``: a random code per participant."""
     completion_url: str | None = None
     """Where the end page sends the participant (``{completion_code}`` in it is filled in)."""
+    queue: bool = False
+    """A queue study: pairs come from an online loop (:mod:`elicitation.queue`), one at a time;
+    ``n_pairs`` is then the most a participant answers."""
 
 
 def create_app(
     db_path: str | os.PathLike[str],
-    pairs: PairPool,
+    pairs: PairPool | QueuePairs,
     conditions: str | tuple[str, ...] | list[str] = CONDITIONS,
     token: str = "",
     *,
@@ -157,11 +163,14 @@ def create_app(
 
     Args:
         db_path: SQLite file (created if missing; WAL mode).
-        pairs: the pool of pairs; pair id = index in the pool.
+        pairs: the pool of pairs (pair id = index in the pool), or :class:`~elicitation.queue.QueuePairs`
+            for a queue study: the pairs an online loop posts to the database
+            (``train.py online --teacher human``), served as they arrive.
         conditions: the conditions participants are assigned to (one name = fixed; several = random,
             block-balanced, seeded).
         token: the researcher token that protects the summary and export (at least 16 characters).
-        n_pairs: pairs shown to each participant (distinct pairs from the pool).
+        n_pairs: pairs shown to each participant (distinct pairs from the pool; in a queue study the
+            most one participant answers).
         seed: seeds the condition and pair assignment (a function of seed and participant number).
         comprehension_check: participants must pass the check before answering.
         counterbalance: show each pair's segments in random left/right order.
@@ -182,7 +191,8 @@ def create_app(
     conds = check_conditions(conditions)
     if not isinstance(token, str) or len(token) < 16:
         raise ValueError("token: expected a secret of at least 16 characters (see secrets.token_urlsafe)")
-    if not 1 <= n_pairs <= len(pairs):
+    queue = isinstance(pairs, QueuePairs)
+    if not 1 <= n_pairs <= (10**6 if queue else len(pairs)):
         raise ValueError(f"n_pairs: expected 1..{len(pairs)} (the pool's size), got {n_pairs}")
     if max_content_length < 1024:
         raise ValueError(f"max_content_length: expected at least 1024 bytes, got {max_content_length}")
@@ -192,12 +202,7 @@ def create_app(
         if not allowed_hosts or not all(isinstance(h, str) and h for h in allowed_hosts):
             raise ValueError(f"allowed_hosts: expected host names (or None for any), got {allowed_hosts!r}")
     limiter = RateLimiter(participants_per_minute, participants_per_minute_per_client)
-    config = {
-        "board": pairs.board.to_strings(),
-        "board_name": pairs.board.name,
-        "segment_length": pairs.length,
-        "n_pool": len(pairs),
-        "pairs_source": pairs_source,
+    settings = {
         "conditions": list(conds),
         "n_pairs": n_pairs,
         "seed": seed,
@@ -206,7 +211,18 @@ def create_app(
         "completion_code": completion_code,
         "completion_url": completion_url,
     }
-    store.init_study(db_path, config, pairs.first, pairs.second)
+    if isinstance(pairs, QueuePairs):
+        store.init_study(db_path, queue_config(pairs.board, pairs.length, **settings), None, None)
+    else:
+        config = {
+            "board": pairs.board.to_strings(),
+            "board_name": pairs.board.name,
+            "segment_length": pairs.length,
+            "n_pool": len(pairs),
+            "pairs_source": pairs_source,
+            **settings,
+        }
+        store.init_study(db_path, config, pairs.first, pairs.second)
     # One idle connection held for the app's lifetime: without it SQLite checkpoints and resets the WAL
     # each time the last per-request connection closes (an fsync per request).
     keeper = store.connect(db_path)
@@ -222,6 +238,7 @@ def create_app(
         counterbalance,
         completion_code,
         completion_url,
+        queue,
     )
 
     app = StudyFlask(__name__)
@@ -403,31 +420,40 @@ def _completion_url(code: str) -> str | None:
 def _pair_view(pair_id: int, swapped: bool, condition: str) -> dict[str, Any]:
     """Both sides of one pair as the template needs them: SVG and the condition's numbers."""
     pool = _study().pool
+    first, second, first_stats, second_stats = pool.pair(_db(), pair_id)
     sides = []
-    order = [("second", pool.second, pool.second_stats), ("first", pool.first, pool.first_stats)]
+    order = [(second, second_stats), (first, first_stats)]
     if not swapped:
         order.reverse()
-    for name, (_, segs, stats) in zip(("left", "right"), order):
+    for name, (segs, stats) in zip(("left", "right"), order):
         rows: list[tuple[str, str]] = []
         if condition == "sum-of-rewards":
-            rows = [("SCORE", money(stats.partial_return[pair_id]))]
+            rows = [("SCORE", money(stats.partial_return[0]))]
         elif condition == "regret":
             rows = [
-                ("BEST POSSIBLE SCORE FROM START", money(stats.value_start[pair_id])),
+                ("BEST POSSIBLE SCORE FROM START", money(stats.value_start[0])),
                 (
                     f"BEST POSSIBLE SCORE GIVEN THESE {pool.length} STEPS",
-                    money(stats.best_given_steps[pair_id]),
+                    money(stats.best_given_steps[0]),
                 ),
-                ("OPPORTUNITY COST", plain_money(stats.regret[pair_id])),
+                ("OPPORTUNITY COST", plain_money(stats.regret[0])),
             ]
         svg = board_svg(
             pool.board,
-            segs.states[pair_id],
-            segs.actions[pair_id],
+            segs.states[0],
+            segs.actions[0],
             uid=f"{name}-board",
             title=f"the {name} drive",
         )
-        sides.append({"name": name, "svg": Markup(svg), "rows": rows})
+        sides.append(
+            {
+                "name": name,
+                "svg": Markup(svg),
+                "rows": rows,
+                "states": segs.states[0].tolist(),
+                "actions": segs.actions[0].tolist(),
+            }
+        )
     return {"pair_id": pair_id, "sides": sides}
 
 
@@ -480,8 +506,8 @@ def _new_participant(ids: dict[str, str | None]) -> store.Participant:
     return store.create_participant(
         _db(),
         conditions=s.conditions,
-        n_pool=len(s.pool),
-        n_pairs=s.n_pairs,
+        n_pool=0 if s.queue else len(s.pool),  # type: ignore[arg-type]
+        n_pairs=0 if s.queue else s.n_pairs,  # a queue study assigns pairs one at a time (next_pair)
         seed=s.seed,
         counterbalance=s.counterbalance,
         check_required=s.comprehension_check,
@@ -498,8 +524,28 @@ def _participant_state(p: store.Participant) -> dict[str, Any]:
         "check_required": _study().comprehension_check and not p.check_passed,
         "pairs": [a.pair_id for a in items],
         "answered": {str(a.pair_id): a.choice for a in items if a.choice is not None},
-        "remaining": sum(a.choice is None for a in items),
+        "remaining": (
+            _study().n_pairs - sum(a.choice is not None for a in items)
+            if _study().queue
+            else sum(a.choice is None for a in items)
+        ),
     }
+
+
+NextPair = tuple[store.Assignment | str, int, int]
+"""``(assignment, or "done" / "waiting", pairs answered, pairs in all)``."""
+
+
+def _next(p: store.Participant) -> NextPair:
+    """The pair the participant answers now, or ``"done"``, or ``"waiting"`` (a queue study whose loop
+    has no open pair for them)."""
+    s, db = _study(), _db()
+    if s.queue:
+        a, answered = next_pair(db, p, s.n_pairs, s.seed, s.counterbalance)
+        return a, answered, s.n_pairs
+    items = store.assignments(db, p)
+    todo = [a for a in items if a.choice is None]
+    return (todo[0] if todo else "done"), len(items) - len(todo), len(items)
 
 
 # --------------------------------------------------------------------------- routes
@@ -592,19 +638,19 @@ def participant(token: str) -> str:
     s = _study()
     if s.comprehension_check and not p.check_passed:
         return render_template("check.html", p=p, questions=QUESTIONS, wrong=[], given={})
-    items = store.assignments(db, p)
-    todo = [a for a in items if a.choice is None]
-    if not todo:
+    a, answered, total = _next(p)
+    if a == "done":
         return render_template(
-            "done.html", p=p, n=len(items), completion_url=_completion_url(p.completion_code)
+            "done.html", p=p, n=answered, completion_url=_completion_url(p.completion_code)
         )
-    a = todo[0]
+    if not isinstance(a, store.Assignment):
+        return render_template("wait.html", p=p, answered=answered, total=total)
     return render_template(
         "pair.html",
         p=p,
         view=_pair_view(a.pair_id, a.swapped, p.condition),
-        number=len(items) - len(todo) + 1,
-        total=len(items),
+        number=answered + 1,
+        total=total,
         choices=[(c, CHOICE_LABELS[c]) for c in CHOICES],
         legend=_legend(),
         length=s.pool.length,
@@ -637,6 +683,7 @@ def answer_form(token: str) -> Response:
         request.form.get("choice"),
         ms,
         check_required=_study().comprehension_check,
+        queue=_study().queue,
     )
     return redirect(url_for("participant", token=token), code=303)  # type: ignore[return-value]
 
@@ -655,6 +702,21 @@ def api_participant(token: str) -> Response:
     return jsonify(_participant_state(store.find_participant(_db(), token)))
 
 
+def api_next(token: str) -> Response:
+    """``{"status": "pair", "pair", "number", "total", "left", "right"}`` (each side its states and
+    actions as drawn), or ``{"status": "check" | "done" | "waiting", ...}``."""
+    p = store.find_participant(_db(), token)
+    s = _study()
+    if s.comprehension_check and not p.check_passed:
+        return jsonify(status="check")
+    a, answered, total = _next(p)
+    if not isinstance(a, store.Assignment):
+        return jsonify(status=a, answered=answered, total=total)
+    view = _pair_view(a.pair_id, a.swapped, p.condition)
+    sides = {side["name"]: {"states": side["states"], "actions": side["actions"]} for side in view["sides"]}
+    return jsonify(status="pair", pair=a.pair_id, number=answered + 1, total=total, **sides)
+
+
 def api_answer() -> tuple[Response, int]:
     body = _json_body()
     unknown = set(body) - {"participant", "pair", "choice", "response_ms"}
@@ -667,6 +729,7 @@ def api_answer() -> tuple[Response, int]:
         body.get("choice"),
         body.get("response_ms"),
         check_required=_study().comprehension_check,
+        queue=_study().queue,
     )
     return jsonify(answer_id=answer_id, pair=body["pair"], choice=body["choice"], condition=p.condition), 201
 
@@ -674,7 +737,10 @@ def api_answer() -> tuple[Response, int]:
 # --------------------------------------------------------------------------- researcher
 def api_summary() -> Response:
     _check_researcher()
-    return jsonify(store.summary(_db()))
+    counts = store.summary(_db())
+    if _study().queue:
+        counts["queue"] = queue_summary(_db())
+    return jsonify(counts)
 
 
 def summary() -> str:
@@ -727,6 +793,7 @@ _ROUTES: tuple[tuple[str, str, Callable[..., Any]], ...] = (
     ("POST", "/p/<token>/answer", answer_form),
     ("POST", "/api/participants", api_new_participant),
     ("GET", "/api/participants/<token>", api_participant),
+    ("GET", "/api/participants/<token>/next", api_next),
     ("POST", "/api/answers", api_answer),
     ("GET", "/api/summary", api_summary),
     ("GET", "/summary", summary),

@@ -10,8 +10,10 @@ what participants see is what the exported dataset says they saw.
 from __future__ import annotations
 
 import os
+import sqlite3
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -60,6 +62,33 @@ def segment_stats(mdp: DeliveryMDP, segments: Segments, values: NDArray[np.float
     s, a, s2 = segments.states[:, :-1], segments.actions, segments.states[:, 1:]
     ret = mdp.features(s, a, s2).sum(axis=1) @ mdp.reward_weights
     return SegmentStats(_ro(ret), _ro(values[segments.start_states]), _ro(values[segments.end_states]))
+
+
+def board_values(mdp: DeliveryMDP) -> NDArray[np.float64]:
+    """``(S,)`` V* at γ = 1 under the board's true reward (read-only)."""
+    vi = value_iteration(mdp.transition_sparse, mdp.reward_matrix, mdp.terminal_mask, gamma=1.0)
+    if not vi.converged:
+        raise ValueError(f"value iteration did not converge on board {mdp.board.name!r}")
+    return _ro(vi.values)
+
+
+class PairSource(Protocol):
+    """Where the app finds the pair it shows: a fixed :class:`PairPool`, or the pairs an online loop
+    posted (:class:`elicitation.queue.QueuePairs`)."""
+
+    @property
+    def board(self) -> Board: ...
+
+    @property
+    def length(self) -> int:
+        """L, transitions per segment."""
+        ...
+
+    def pair(
+        self, conn: sqlite3.Connection, pair_id: int
+    ) -> tuple[Segments, Segments, SegmentStats, SegmentStats]:
+        """Pair ``pair_id``'s two segments (one each) and their statistics."""
+        ...
 
 
 def check_segments_on_board(mdp: DeliveryMDP, segments: Segments, which: str) -> None:
@@ -115,10 +144,10 @@ class PairPool:
         mdp = compile_board(self.board)
         check_segments_on_board(mdp, self.first, "first")
         check_segments_on_board(mdp, self.second, "second")
-        vi = value_iteration(mdp.transition_sparse, mdp.reward_matrix, mdp.terminal_mask, gamma=1.0)
-        if not vi.converged:
-            raise ValueError(f"PairPool: value iteration did not converge on board {self.board.name!r}")
-        values = _ro(vi.values)
+        try:
+            values = board_values(mdp)
+        except ValueError as e:
+            raise ValueError(f"PairPool: {e}") from None
         object.__setattr__(self, "mdp", mdp)
         object.__setattr__(self, "values", values)
         object.__setattr__(self, "first_stats", segment_stats(mdp, self.first, values))
@@ -131,6 +160,18 @@ class PairPool:
     def length(self) -> int:
         """L, transitions per segment."""
         return self.first.length
+
+    def pair(
+        self, conn: sqlite3.Connection, pair_id: int
+    ) -> tuple[Segments, Segments, SegmentStats, SegmentStats]:
+        """Pair ``pair_id`` of the pool (``conn`` unused: the pool is in memory)."""
+        i = [pair_id]
+        return (
+            self.first[i],
+            self.second[i],
+            segment_stats(self.mdp, self.first[i], self.values),
+            segment_stats(self.mdp, self.second[i], self.values),
+        )
 
     @classmethod
     def sample(

@@ -11,7 +11,9 @@ Tables (see ``docs/elicitation.md``):
 * ``assignments`` — the ordered pairs each participant is shown and whether the two segments are
   swapped on screen (``swapped = 1``: the pool's *second* segment is drawn on the left);
 * ``answers`` — one row per answer: participant, pair, condition, choice, time; ``UNIQUE(participant_id,
-  pair_id)`` makes a second answer to the same pair impossible, whatever the server does.
+  pair_id)`` makes a second answer to the same pair impossible, whatever the server does;
+* ``queue_batches``, ``queue_pairs`` — only in a queue study (:mod:`elicitation.queue`): the batches of
+  pairs an online loop posted, and which pool pair is which position of which batch.
 
 Every write runs in one ``BEGIN IMMEDIATE`` transaction, so concurrent participants never see or leave
 a half-written state.
@@ -35,7 +37,7 @@ from numpy.typing import NDArray
 from elicitation.conditions import CHOICES, CONDITIONS
 from rlhf.segments import Segments
 
-SCHEMA_VERSION = 2  # 2: participants.external_study_id, external_session_id
+SCHEMA_VERSION = 3  # 2: participants.external_study_id, external_session_id; 3: queue_batches, queue_pairs
 BUSY_TIMEOUT_S = 30.0
 TOKEN_BYTES = 18  # 144 random bits; the token is 24 url-safe characters
 MAX_TOKEN_CHARS = 64
@@ -90,6 +92,19 @@ CREATE TABLE IF NOT EXISTS answers (
     FOREIGN KEY (participant_id, pair_id) REFERENCES assignments(participant_id, pair_id)
 );
 CREATE INDEX IF NOT EXISTS answers_by_condition ON answers(condition);
+CREATE INDEX IF NOT EXISTS answers_by_pair ON answers(pair_id);
+CREATE TABLE IF NOT EXISTS queue_batches (
+    batch_id  TEXT PRIMARY KEY,
+    n_pairs   INTEGER NOT NULL CHECK (n_pairs >= 1),
+    posted_at REAL NOT NULL,
+    closed_at REAL
+);
+CREATE TABLE IF NOT EXISTS queue_pairs (
+    pair_id  INTEGER PRIMARY KEY REFERENCES pairs(pair_id),
+    batch_id TEXT NOT NULL REFERENCES queue_batches(batch_id),
+    position INTEGER NOT NULL CHECK (position >= 0),
+    UNIQUE (batch_id, position)
+);
 """
 
 
@@ -143,13 +158,22 @@ def _segments_rows(first: Segments, second: Segments) -> list[tuple[int, str, st
 
 
 def init_study(
-    db_path: str | os.PathLike[str], config: dict[str, Any], first: Segments, second: Segments
+    db_path: str | os.PathLike[str],
+    config: dict[str, Any],
+    first: Segments | None,
+    second: Segments | None,
+    *,
+    update_config: bool = True,
 ) -> dict[str, Any]:
     """Create the database (WAL mode) and store the study, or open an existing one.
 
     An existing database must hold the same pairs and board: a study's data only make sense with the
     pairs it showed. Other settings (conditions, check, pairs per participant) may change between
-    runs; the new ones are stored.
+    runs; the new ones are stored. ``first = second = None`` is a **queue study**
+    (``config["queue"]`` true, :mod:`elicitation.queue`): its pairs arrive from an online loop, so an
+    existing database must be a queue study on the same board with the same segment length.
+    ``update_config=False`` checks an existing study but keeps its stored settings (the online loop's
+    side of a queue study opens the database without changing how the app serves it).
 
     Returns:
         The stored config.
@@ -172,7 +196,7 @@ def init_study(
             _migrate(conn)
         except sqlite3.DatabaseError as e:
             raise ValueError(f"--db {path}: not a study database ({e})") from None
-        rows = _segments_rows(first, second)
+        rows = [] if first is None or second is None else _segments_rows(first, second)
         with transaction(conn):
             stored = conn.execute("SELECT value FROM study WHERE key = 'config'").fetchone()
             if stored is None:
@@ -183,6 +207,25 @@ def init_study(
             old = json.loads(stored["value"])
             if old.get("board") != config.get("board"):
                 raise ValueError(f"--db {path}: holds a study on another board; use a new --db file")
+            if bool(old.get("queue")) != (first is None):
+                raise ValueError(
+                    f"--db {path}: holds a study "
+                    + (
+                        "whose pairs come from an online loop's queue; add --queue"
+                        if old.get("queue")
+                        else "with a fixed pool of pairs, not a queue; use a new --db file for a queue study"
+                    )
+                )
+            if first is None:
+                if old.get("segment_length") != config.get("segment_length"):
+                    raise ValueError(
+                        f"--db {path}: holds a queue study of {old.get('segment_length')}-step segments, "
+                        f"not {config.get('segment_length')}; use a new --db file"
+                    )
+                if not update_config:
+                    return dict(old)
+                conn.execute("UPDATE study SET value = ? WHERE key = 'config'", (json.dumps(config),))
+                return dict(config)
             have = [tuple(r) for r in conn.execute("SELECT * FROM pairs ORDER BY pair_id")]
             if have != rows:
                 raise ValueError(
@@ -382,16 +425,18 @@ def record_answer(
     response_ms: object = None,
     *,
     check_required: bool,
+    queue: bool = False,
 ) -> tuple[Participant, int]:
     """Validate and store one answer in one transaction; returns the participant and the answer's row id.
 
     Pairs are answered in the order they are shown: the pair at position ``k`` is accepted only when
-    positions ``0 … k−1`` have answers.
+    positions ``0 … k−1`` have answers. In a queue study (``queue``) a pair whose batch the online loop
+    has closed is no longer answerable (410).
 
     Raises:
         Refused: 400 bad choice / pair id / response time, 403 forged participant or check not passed,
             404 pair unknown or not one of this participant's, 409 pair already answered or an earlier
-            pair still open.
+            pair still open, 410 a queue pair the loop no longer asks.
     """
     if not isinstance(choice, str) or choice not in CHOICES:
         raise Refused(400, f"choice must be one of {', '.join(CHOICES)}")
@@ -416,6 +461,12 @@ def record_answer(
         ).fetchone()
         if row is None:
             raise Refused(404, f"pair {pair_id} is not one of this participant's pairs")
+        if queue and _withdrawn(conn, pair_id):
+            raise Refused(
+                410,
+                f"pair {pair_id} is no longer asked: the learner has moved on without it; reload your study "
+                "page for the next pair",
+            )
         first_open = conn.execute(
             "SELECT a.position, a.pair_id FROM assignments a LEFT JOIN answers x "
             "ON x.participant_id = a.participant_id AND x.pair_id = a.pair_id "
@@ -445,6 +496,16 @@ def record_answer(
         except sqlite3.IntegrityError:
             raise Refused(409, f"pair {pair_id} has already been answered") from None
     return participant, int(cur.lastrowid or 0)
+
+
+def _withdrawn(conn: sqlite3.Connection, pair_id: int) -> bool:
+    """Whether ``pair_id`` belongs to a queue batch that is closed."""
+    row = conn.execute(
+        "SELECT b.closed_at FROM queue_pairs q JOIN queue_batches b ON b.batch_id = q.batch_id "
+        "WHERE q.pair_id = ?",
+        (pair_id,),
+    ).fetchone()
+    return row is not None and row[0] is not None
 
 
 # --------------------------------------------------------------------------- summary / export

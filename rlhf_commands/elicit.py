@@ -4,6 +4,8 @@ Serves the app of :mod:`elicitation` with waitress (a production WSGI server: a 
 threads, idle connections closed after a timeout, bounded headers and bodies) on localhost by default,
 and prints the participant link and the researcher's summary link (with the token).
 ``train.py elicit-export`` (:mod:`rlhf_commands.elicit_export`) turns the database into datasets.
+With ``--queue`` the pairs are the pending queries of an online loop
+(``train.py online --teacher human --queue DB``, :mod:`elicitation.queue`), served as they are posted.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from elicitation import PairPool
+    from elicitation.queue import QueuePairs
     from elicitation.server import ServerSettings
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
@@ -39,8 +42,13 @@ class Args:
     pairs: Path | None = None
     """A PreferenceDataset .npz whose pairs are shown (labels ignored). Default: pairs sampled on the
     delivery task with rlhf.segments.sample_pairs."""
+    queue: bool = False
+    """Serve the pending queries of an online loop instead of a fixed pool: run
+    `train.py online --teacher human --queue DB` with the same database; each participant gets the
+    loop's unanswered pairs one at a time, as they are posted (at most --n-pairs)."""
     n_pairs: int = 40
-    """Pairs shown to each participant (distinct pairs from the pool)."""
+    """Pairs shown to each participant (distinct pairs from the pool; with --queue the most one
+    participant answers)."""
     pool_size: int = 1000
     """Number of pairs to sample for the pool when --pairs is not given."""
     seed: int = 0
@@ -150,10 +158,16 @@ def _server_settings(args: Args) -> ServerSettings:
         raise ValueError(f"--{str(e).replace('_s:', ':').replace('_', '-')}") from None
 
 
-def _pool(args: Args) -> tuple[PairPool, str]:
-    """The pair pool (from ``--pairs`` or sampled) and a description of where it came from."""
+def _pool(args: Args) -> tuple[PairPool | QueuePairs, str]:
+    """The pair pool (from ``--pairs`` or sampled, or the queue) and a description of where it came from."""
     from elicitation import PairPool
 
+    if args.queue:
+        from elicitation.queue import QueuePairs
+
+        if args.pairs is not None:
+            raise ValueError("--pairs: not with --queue (the pairs come from the online loop)")
+        return QueuePairs.for_database(args.db), "the online loop's queue"
     if args.pairs is not None:
         pool = PairPool.from_dataset(args.pairs)
         source = str(args.pairs)
@@ -177,7 +191,12 @@ def _report(
 ) -> None:
     """The links (participant, summary), what to run afterwards, and warnings about exposure."""
     base = f"http://{_shown_host(args)}:{port}"
-    print(f"study database : {args.db}  ({n_pool} pairs in the pool, {args.n_pairs} per participant)")
+    if args.queue:
+        print(
+            f"study database : {args.db}  (pairs from the online loop's queue, at most {args.n_pairs} per participant)"
+        )
+    else:
+        print(f"study database : {args.db}  ({n_pool} pairs in the pool, {args.n_pairs} per participant)")
     print(
         f"conditions     : {', '.join(conditions)}; comprehension check {'on' if args.comprehension_check else 'off'}"
     )
@@ -227,7 +246,7 @@ def run(args: Args) -> int:
     logging.getLogger("elicitation.access").setLevel(logging.INFO)
     server = None if args.dry_run else make_server(app, settings)
     port = args.port if server is None else server.port
-    _report(args, port, len(pool), conditions, token, allowed_hosts)
+    _report(args, port, 0 if args.queue else len(pool), conditions, token, allowed_hosts)
     sys.stdout.flush()
     if server is None:
         return 0

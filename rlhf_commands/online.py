@@ -9,18 +9,27 @@ Outputs in ``--out``: ``config.json``, ``results.json`` (``{"env", "queries", "m
 (per seed, with per-round timings), ``curves.png``, and ``loops/<method>/seed_<s>/`` (labels,
 ``progress.csv``, TensorBoard events). A rerun with the same flags resumes without asking the teacher
 again for labelled pairs.
+
+``--teacher human --queue DB``: people answer instead of a synthetic teacher. Each round's queries are
+posted to the study database ``DB`` (:class:`elicitation.queue.StudyQueue`), which
+``train.py elicit --db DB --queue`` serves to participants, and the loop waits for their answers
+(:class:`rlhf.teachers.QueueTeacher`: until ``--proceed-at`` of them are answered, or ``--answer-timeout``
+seconds have passed). Defaults then: one method (``regret_aware_regret``) and one seed.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import delivery_env  # noqa: F401  (registers the delivery_env/* ids)
 from rlhf.experiments.online import DEFAULT_METHODS, OnlineSettings, run_online
 from rlhf.experiments.online_env import ENV_DEFAULT_METHODS, EnvOnlineSettings, is_tabular_env, run_env_online
 from rlhf_commands._flags import pick
+
+if TYPE_CHECKING:
+    from rlhf.teachers import QueueTeacher
 
 QUICK_METHODS: tuple[str, ...] = ("uniform_partial_return", "regret_aware_regret", "greedy_advantage_uniform")
 ENV_QUICK: dict[str, object] = {
@@ -48,8 +57,19 @@ class Args:
     """Number of seeds, seed … seed + seeds − 1 (default 5; 1 with --quick)."""
     methods: tuple[str, ...] | None = None
     """Methods <selector>_<model> or greedy_advantage_<selector> (default: all seven; three with --quick)."""
-    teacher: Literal["regret", "partial_return"] = "regret"
-    """The synthetic teacher (noiseless)."""
+    teacher: Literal["regret", "partial_return", "human"] = "regret"
+    """The synthetic teacher (noiseless), or "human": people answer through --queue."""
+    queue: Path | None = None
+    """With --teacher human: the study database the queries are posted to (serve it with
+    `train.py elicit --db DB --queue`)."""
+    answer_timeout: float | None = None
+    """With --teacher human: seconds after a round's queries are posted after which the loop goes on
+    with the answers it has (unanswered pairs count as asked, not labelled). Default: no timeout."""
+    proceed_at: float = 1.0
+    """With --teacher human: the fraction of a round's queries whose answers let the loop go on before
+    the timeout (1 = all of them)."""
+    poll_seconds: float = 2.0
+    """With --teacher human: seconds between two looks at the answers."""
     n_rounds: int | None = None
     """Rounds of the query schedule (default 8, 6 on a non-tabular env; 3 with --quick)."""
     n_members: int | None = None
@@ -102,15 +122,52 @@ def run_env(args: Args) -> int:
     return 0
 
 
+def _human_teacher(args: Args, segment_length: int) -> QueueTeacher | None:
+    """The queue teacher of ``--teacher human`` (None for a synthetic teacher)."""
+    if args.teacher != "human":
+        if args.queue is not None:
+            raise ValueError("--queue: only with --teacher human")
+        return None
+    if args.queue is None:
+        raise ValueError("--teacher human: name the study database people answer through with --queue DB")
+    if args.queue.is_dir():
+        raise ValueError(f"--queue {args.queue}: is a directory, expected a study database file")
+    from elicitation.queue import StudyQueue
+    from rlhf.teachers import QueueTeacher
+
+    if args.answer_timeout is not None and not args.answer_timeout >= 0:
+        raise ValueError(f"--answer-timeout: expected seconds >= 0, got {args.answer_timeout}")
+    if not 0 < args.proceed_at <= 1:
+        raise ValueError(f"--proceed-at: expected a fraction in (0, 1], got {args.proceed_at}")
+    if not args.poll_seconds > 0:
+        raise ValueError(f"--poll-seconds: expected seconds > 0, got {args.poll_seconds}")
+    return QueueTeacher(
+        StudyQueue(args.queue, segment_length=segment_length),
+        timeout_s=args.answer_timeout,
+        proceed_at=args.proceed_at,
+        poll_s=args.poll_seconds,
+        progress=lambda line: print(line, flush=True),
+    )
+
+
 def run(args: Args) -> int:
     if not is_tabular_env(args.env):
+        if args.teacher == "human" or args.queue is not None:
+            raise ValueError(
+                f"--teacher human: people answer through the delivery study app, so only on the delivery "
+                f"task, not {args.env}"
+            )
         return run_env(args)
     quick = args.quick
+    human = args.teacher == "human"
+    default_methods = ("regret_aware_regret",) if human else (QUICK_METHODS if quick else DEFAULT_METHODS)
     settings = OnlineSettings(
         env_id=args.env,
         queries=pick(args.queries, quick, default=200, quick_default=24),
-        seeds=tuple(range(args.seed, args.seed + pick(args.seeds, quick, default=5, quick_default=1))),
-        methods=tuple(args.methods) if args.methods else (QUICK_METHODS if quick else DEFAULT_METHODS),
+        seeds=tuple(
+            range(args.seed, args.seed + pick(args.seeds, quick, default=1 if human else 5, quick_default=1))
+        ),
+        methods=tuple(args.methods) if args.methods else default_methods,
         teacher=args.teacher,
         n_rounds=pick(args.n_rounds, quick, default=8, quick_default=3),
         n_members=pick(args.n_members, quick, default=4, quick_default=2),
@@ -118,7 +175,14 @@ def run(args: Args) -> int:
         **({"first_round_steps": 200} if quick else {}),
     )
     out = args.out or Path("runs/online-quick" if quick else "runs/online")
-    results = run_online(settings, out, verbose=int(args.verbose), progress=print)
+    teacher = _human_teacher(args, settings.segment_length)
+    if teacher is not None:
+        print(
+            f"posting each round's queries to {args.queue}; serve them with: "
+            f"python train.py elicit --db {args.queue} --queue",
+            flush=True,
+        )
+    results = run_online(settings, out, verbose=int(args.verbose), progress=print, teacher=teacher)
     width = max(len(m) for m in results["methods"])
     for name, row in results["methods"].items():
         print(f"{name:<{width}}  scaled return {row['true_return']:.3f} ± {row['true_return_std']:.3f}")

@@ -37,7 +37,7 @@ from rlhf.plotting import pyplot, save_figure
 from rlhf.policies import TabularPolicy
 from rlhf.queries import SELECTORS, make_selector
 from rlhf.rollouts import PolicyPredictor, StartStateEnv, projected_scaled_return
-from rlhf.teachers import PartialReturnTeacher, RegretTeacher, TabularAdvantageOracle
+from rlhf.teachers import PartialReturnTeacher, RegretTeacher, TabularAdvantageOracle, Teacher
 from rlhf.types import TabularMDP, as_tabular_mdp
 
 __all__ = [
@@ -62,6 +62,7 @@ DEFAULT_METHODS: tuple[str, ...] = (
     "greedy_advantage_regret_aware",
 )
 RESULT_VERSION = 1
+HUMAN_NEEDS_QUEUE = "--teacher human: name the study database people answer through with --queue DB"
 
 
 def parse_method(name: str) -> tuple[str, str]:
@@ -92,7 +93,9 @@ class OnlineSettings:
     queries: int
     seeds: tuple[int, ...]
     methods: tuple[str, ...] = DEFAULT_METHODS
-    teacher: Literal["regret", "partial_return"] = "regret"
+    teacher: Literal["regret", "partial_return", "human"] = "regret"
+    """A noiseless synthetic teacher, or ``"human"``: the teacher is passed to :func:`run_online`
+    (a :class:`~rlhf.teachers.QueueTeacher`, people answering through a queue)."""
     n_rounds: int = 8
     schedule: QuerySchedule = "hyperbolic"
     initial_fraction: float = 0.25
@@ -112,8 +115,10 @@ class OnlineSettings:
             raise ValueError(f"--queries: expected an integer >= 1, got {self.queries}")
         if not self.seeds:
             raise ValueError("--seeds: expected at least one seed")
-        if self.teacher not in ("regret", "partial_return"):
-            raise ValueError(f"--teacher: expected 'regret' or 'partial_return', got {self.teacher!r}")
+        if self.teacher not in ("regret", "partial_return", "human"):
+            raise ValueError(
+                f"--teacher: expected 'regret', 'partial_return' or 'human', got {self.teacher!r}"
+            )
         if self.schedule not in SCHEDULES:
             raise ValueError(f"--schedule: expected one of {SCHEDULES}, got {self.schedule!r}")
         if self.n_rounds < 1 or self.n_members < 1 or self.oversampling < 1:
@@ -169,6 +174,8 @@ def _learner_factory(
 
 
 def _teacher(s: OnlineSettings, mdp: TabularMDP) -> RegretTeacher | PartialReturnTeacher:
+    if s.teacher == "human":
+        raise ValueError(HUMAN_NEEDS_QUEUE)
     if s.teacher == "regret":
         return RegretTeacher(oracle=TabularAdvantageOracle.from_mdp(as_tabular_mdp(mdp), s.gamma))
     return PartialReturnTeacher()
@@ -186,9 +193,10 @@ def _evaluator(env: gym.Env[Any, Any], mdp: TabularMDP, gamma: float) -> Callabl
 
 
 def run_method_seed(
-    s: OnlineSettings, method: str, seed: int, folder: Path, verbose: int = 0
+    s: OnlineSettings, method: str, seed: int, folder: Path, verbose: int = 0, teacher: Teacher | None = None
 ) -> dict[str, Any]:
-    """One loop: its per-round records (curve, timings); cached in ``folder/result.json``."""
+    """One loop: its per-round records (curve, timings); cached in ``folder/result.json``. ``teacher``
+    replaces the synthetic one of ``s.teacher`` (required for ``"human"``)."""
     key = {"version": RESULT_VERSION, "settings": _jsonable(s), "method": method, "seed": seed}
     cached = folder / "result.json"
     if cached.is_file():
@@ -206,7 +214,7 @@ def run_method_seed(
     )
     loop = OnlineLoop(
         env,
-        _teacher(s, mdp),
+        _teacher(s, mdp) if teacher is None else teacher,
         ensemble,
         GreedyAgent(seed=seed),
         make_selector(selector),
@@ -294,10 +302,15 @@ def run_online(
     command: str = "online",
     verbose: int = 0,
     progress: Callable[[str], None] | None = None,
+    teacher: Teacher | None = None,
 ) -> dict[str, Any]:
     """Every (method, seed) loop into ``out`` (resumable), then ``results.json``, ``curves.json``
-    (per-seed curves and round timings) and ``curves.png``. Returns the ``results.json`` content."""
+    (per-seed curves and round timings) and ``curves.png``. Returns the ``results.json`` content.
+    ``teacher`` replaces the synthetic teacher of ``s.teacher`` in every loop (``"human"``: a
+    :class:`~rlhf.teachers.QueueTeacher`)."""
     tabular_env(s.env_id)  # refuse a bad env before claiming the folder
+    if s.teacher == "human" and teacher is None:
+        raise ValueError(HUMAN_NEEDS_QUEUE)
     with run_folder(out, command) as rf:
         config = {"settings": _jsonable(s)}
         stored = out / "config.json"
@@ -311,7 +324,8 @@ def run_online(
         per_seed: dict[str, list[dict[str, Any]]] = {}
         for method in s.methods:
             for seed in s.seeds:
-                res = run_method_seed(s, method, seed, out / "loops" / method / f"seed_{seed}", verbose)
+                folder = out / "loops" / method / f"seed_{seed}"
+                res = run_method_seed(s, method, seed, folder, verbose, teacher)
                 per_seed.setdefault(method, []).append(res)
                 if progress is not None:
                     progress(f"{method} seed {seed}: final scaled return {res['curve'][-1][1]:.3f}")

@@ -37,7 +37,8 @@ for the same generator state.
 
 Modules: :mod:`~rlhf.teachers.oracles` (the oracle Protocol, exact ``A*``), :mod:`~rlhf.teachers.dqn`
 (the DQN oracle and its cached training), :mod:`~rlhf.teachers.synthetic` (the teachers and
-:func:`label_pairs`). Every public name is importable from ``rlhf.teachers``.
+:func:`label_pairs`), :mod:`~rlhf.teachers.queue` (:class:`QueueTeacher`: people answer through a
+:class:`PreferenceQueue`). Every public name is importable from ``rlhf.teachers``.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ from rlhf.teachers.dqn import (
     train_dqn_oracle,
 )
 from rlhf.teachers.oracles import AdvantageOracle, TabularAdvantageOracle
+from rlhf.teachers.queue import BatchAnswers, PreferenceQueue, QueueTeacher
 from rlhf.teachers.synthetic import PartialReturnTeacher, RegretTeacher, Teacher, TeacherModel, label_pairs
 
 __all__ = [
@@ -57,8 +59,11 @@ __all__ = [
     "ORACLE_FORMAT",
     "ORACLE_FORMAT_VERSION",
     "AdvantageOracle",
+    "BatchAnswers",
     "DQNAdvantageOracle",
     "PartialReturnTeacher",
+    "PreferenceQueue",
+    "QueueTeacher",
     "RegretTeacher",
     "TabularAdvantageOracle",
     "Teacher",

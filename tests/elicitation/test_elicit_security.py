@@ -313,7 +313,7 @@ def test_a_database_of_the_first_schema_is_upgraded_in_place(make_app, db_path):
     conn.close()
     client = make_app(comprehension_check=False).test_client()
     assert client.post("/api/participants", json={"external_session_id": "s"}).status_code == 201
-    assert rows(db_path, "SELECT value FROM study WHERE key = 'schema_version'") == [("2",)]
+    assert rows(db_path, "SELECT value FROM study WHERE key = 'schema_version'") == [("3",)]
     assert rows(db_path, "SELECT external_session_id FROM participants") == [("s",)]
 
 
