@@ -151,8 +151,10 @@ def _human_teacher(args: Args, segment_length: int) -> QueueTeacher | None:
 
 
 def run(args: Args) -> int:
+    if args.queue is not None and args.teacher != "human":
+        raise ValueError("--queue: only with --teacher human")
     if not is_tabular_env(args.env):
-        if args.teacher == "human" or args.queue is not None:
+        if args.teacher == "human":
             raise ValueError(
                 f"--teacher human: people answer through the delivery study app, so only on the delivery "
                 f"task, not {args.env}"
