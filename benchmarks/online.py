@@ -56,13 +56,14 @@ def _row(method: str, runs: list[dict[str, Any]], threshold: float) -> str:
         for k in ("select", "update", "agent")
     }
     use = cpu if np.isfinite(list(cpu.values())).all() and cpu["agent"] > 0 else wall
-    ratio = (use["select"] + use["update"]) / use["agent"] if use["agent"] > 0 else float("inf")
+    trained = use["agent"] > 1e-3  # greedy Â* and planning agents train nothing
+    ratio = f"{(use['select'] + use['update']) / use['agent']:.3f}" if trained else "— (no training)"
     cpu_cells = " / ".join(f"{cpu[k]:.3f}" for k in ("select", "update", "agent"))
     return (
         f"| {method} | {', '.join('never' if q is None else str(q) for q in reach)} "
         f"| {sum(q is not None for q in reach)}/{len(reach)} | {final.mean():.3f} ± {final.std():.3f} "
         f"| {wall['collect']:.3f} | {wall['select']:.3f} | {wall['update']:.2f} | {wall['agent']:.2f} "
-        f"| {cpu_cells} | {ratio:.3f} |"
+        f"| {cpu_cells} | {ratio} |"
     )
 
 
