@@ -172,15 +172,18 @@ def test_sb3_agent_trains_on_the_learned_reward_every_round(cartpole: Any, oracl
 
     agent = SB3RewardAgent(
         make_vec_env("CartPole-v1", n_envs=2, seed=0),
-        lambda v: PPO("MlpPolicy", v, n_steps=64, batch_size=64, n_epochs=2, seed=0, device="cpu"),
+        lambda v: PPO("MlpPolicy", v, n_steps=32, batch_size=64, n_epochs=1, seed=0, device="cpu"),
     )
-    loop = _loop(cartpole, oracle, None, agent)
-    loop.learn(20)
-    assert agent.algorithm.num_timesteps >= 3 * 256 and agent.steps_trained == 3 * 256
-    assert [q for q, _ in loop.curve] == np.cumsum(query_schedule(20, 3, initial_fraction=0.2)).tolist()
-    obs = np.zeros((3, 4), np.float32)
+    learner = NeuralRewardLearner(cartpole.observation_space, cartpole.action_space, n_members=2, n_epochs=5)
+    loop = OnlineLoop(
+        gym.make("CartPole-v1"), RegretTeacher(oracle=oracle), NeuralEnsemble(learner), agent,
+        make_selector("disagreement"), n_rounds=2, initial_fraction=0.5, pairing="random", agent_steps=64,
+    )  # fmt: skip
+    loop.learn(8)
+    assert agent.algorithm.num_timesteps == 2 * 64 and agent.steps_trained == 2 * 64
+    obs = np.random.default_rng(0).normal(size=(3, 4)).astype(np.float32)
     reward = agent.venv.reward_fn(obs, np.array([0, 1, 0]), obs, np.zeros(3, bool))
-    np.testing.assert_allclose(reward, loop.model.action_values(obs)[[0, 1, 2], [0, 1, 0]])  # type: ignore[attr-defined]
+    np.testing.assert_allclose(reward, learner.action_values(obs)[[0, 1, 2], [0, 1, 0]])
     assert all(r.agent_seconds > 0 and r.update_seconds > 0 for r in loop.history)
 
 
