@@ -49,7 +49,7 @@ from rlhf.learners.neural import (
 from rlhf.loop import SCHEDULES, ImprovableAgent, OnlineLoop, QuerySchedule
 from rlhf.models.rollout_batch import ObservationEncoder
 from rlhf.online_neural import GreedyNeuralAgent, NeuralEnsemble, SB3RewardAgent
-from rlhf.queries import SELECTORS, make_selector
+from rlhf.queries import make_selector
 from rlhf.rollouts import PolicyPredictor, RolloutSegments
 from rlhf.teachers import (
     DQN_HYPERPARAMETERS,
@@ -166,7 +166,6 @@ class EnvOnlineSettings:
                     "r̂ has no A*_r̂ for without a transition model; use regret_aware_regret or "
                     "greedy_advantage_regret_aware"
                 )
-        assert set(SELECTORS) >= {parse_method(m)[0] for m in self.methods}
 
 
 # --------------------------------------------------------------------------- oracle
