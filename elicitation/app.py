@@ -25,7 +25,7 @@ Researcher pages, behind the start-up token (``?token=`` or ``Authorization: Bea
 Refusals: 400 malformed body (not JSON, nested too deep, unknown fields), a choice outside the four
 or a ``Host`` not in ``allowed_hosts``; 403 forged participant id / missing token / check not passed /
 a state-changing request from a foreign ``Origin`` or ``Referer``; 404 unknown pair; 409 second answer
-to a pair or an answer out of order; 413 body over ``max_content_length``; 415 a JSON endpoint called
+to a pair or an answer out of order; 410 a queue pair the online loop no longer asks; 413 body over ``max_content_length``; 415 a JSON endpoint called
 without ``Content-Type: application/json``; 429 too many new participants (with ``Retry-After``). A
 refused request stores nothing.
 """
