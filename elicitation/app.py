@@ -756,6 +756,7 @@ def summary() -> str:
         study=s,
         export_links={c: _export_link(links, c) for c in CONDITIONS},
         link_minutes=links.ttl_s // 60,
+        queue=queue_summary(_db()) if s.queue else None,
     )
 
 

@@ -183,9 +183,14 @@ class StudyQueue:
         self.segment_length = int(segment_length)
         self.mdp = compile_board(self.board)
         self._clock = clock
-        init_study(
-            self.db_path, queue_config(self.board, self.segment_length), None, None, update_config=False
-        )
+        try:
+            init_study(
+                self.db_path, queue_config(self.board, self.segment_length), None, None, update_config=False
+            )
+        except ValueError as e:  # the loop names this database with --queue
+            raise ValueError(
+                str(e).replace("--db ", "--queue ", 1).replace("--db file", "--queue file")
+            ) from None
 
     def _connect(self) -> sqlite3.Connection:
         return connect(self.db_path)

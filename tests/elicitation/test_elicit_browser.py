@@ -191,3 +191,45 @@ def test_a_participant_goes_through_the_study_in_a_browser(browser, docs_pool, c
     assert shot.stat().st_size > 10_000
     if os.environ.get("UPDATE_SCREENSHOTS") == "1":
         _update_screenshots(tmp_path, shot)
+
+
+def test_a_participant_answers_an_online_loops_queries_in_a_browser(browser, tmp_path):
+    """A queue study: the pairs the loop posted, one page each; then the waiting page, which reloads
+    itself (under the strict CSP) and shows the next round's pair as soon as the loop posts it."""
+    import gymnasium as gym
+
+    from elicitation.queue import QueuePairs, StudyQueue
+    from rlhf.rollouts import collect_pairs
+
+    db = tmp_path / "study.sqlite"
+    queue = StudyQueue(db)
+    app = create_app(db, QueuePairs.for_database(db), "regret", TOKEN, n_pairs=10, comprehension_check=False)
+    first, second = collect_pairs(gym.make("delivery_env/Delivery-v0"), None, 3, np.random.default_rng(3))
+    queue.post("aa" * 16, first[:2], second[:2])
+    page = browser.new_page(viewport={"width": 1280, "height": 900})
+    page.set_default_timeout(10_000)
+    console_errors: list[str] = []
+    page.on("console", lambda m: console_errors.append(m.text) if m.type == "error" else None)
+    try:
+        with ServerThread(app) as server:
+            page.goto(server.url + "/")
+            page.click("#start")
+            page.click("#continue")
+            for k, choice in enumerate(["left", "right"]):
+                assert f"Pair {k + 1} of 10" in page.inner_text("header")
+                assert page.locator("svg.board g.segment").count() == 2
+                assert "OPPORTUNITY COST" in page.inner_text("main")
+                page.click(f"#choice-{choice}")
+            page.wait_for_selector("#waiting")
+            queue.close("aa" * 16)  # the loop goes on and posts its next round
+            queue.post("bb" * 16, first[2:], second[2:])
+            page.wait_for_selector("#choice-same", timeout=20_000)  # the page reloaded by itself
+            assert "Pair 3 of 10" in page.inner_text("header")
+            page.click("#choice-same")
+            page.wait_for_selector("#waiting")
+    finally:
+        page.close()
+    assert not console_errors, console_errors
+    assert queue.answers("aa" * 16).answered.tolist() == [True, True]
+    assert queue.answers("bb" * 16).labels.tolist() == [0.5]
+    assert [r[0] for r in rows(db, "SELECT choice FROM answers ORDER BY id")] == ["left", "right", "same"]

@@ -5,9 +5,17 @@ again, proceeding without answers after a timeout, and forged or stale input ref
 
 from __future__ import annotations
 
+import json
+import re
+import signal
+import subprocess
+import sys
 import threading
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -24,6 +32,7 @@ from rlhf.rollouts import RolloutPreferences, RolloutSegments, collect_pairs
 from rlhf.teachers import PartialReturnTeacher, QueueTeacher
 
 ENV = "delivery_env/Delivery-v0"
+REPO = Path(__file__).resolve().parents[2]
 MDP = compile_board(delivery_task())
 
 
@@ -312,3 +321,112 @@ def test_commands_refuse_a_human_teacher_without_a_queue_and_serve_one(tmp_path:
     StudyQueue(db)  # the loop side opens what the app created
     assert train.main(["elicit", "--db", str(db), "--dry-run", "--token", "t" * 20]) == 2
     assert "add --queue" in capsys.readouterr().err
+
+
+class Reply:
+    def __init__(self, status: int, body: bytes) -> None:
+        self.status_code, self._body = status, body
+
+    def get_json(self) -> Any:
+        return json.loads(self._body)
+
+
+class HttpClient:
+    """The few calls ``Person`` makes, over HTTP to a real server (``base`` may change: a restart)."""
+
+    def __init__(self, base: str) -> None:
+        self.base = base
+
+    def _call(self, method: str, path: str, body: Any = None) -> Reply:
+        data = None if body is None else json.dumps(body).encode()
+        headers = {} if body is None else {"Content-Type": "application/json"}
+        while True:
+            req = urllib.request.Request(self.base + path, data, headers, method=method)
+            try:
+                with urllib.request.urlopen(req, timeout=60) as r:
+                    return Reply(r.status, r.read())
+            except urllib.error.HTTPError as e:
+                return Reply(e.code, e.read())
+            except (urllib.error.URLError, ConnectionError):
+                time.sleep(0.05)  # the server is down (killed): try again, as a browser's reload would
+
+    def get(self, path: str) -> Reply:
+        return self._call("GET", path)
+
+    def post(self, path: str, json: Any = None) -> Reply:
+        return self._call("POST", path, json)
+
+
+def start_server(db: Path) -> tuple[subprocess.Popen[str], str]:
+    cmd = [sys.executable, str(REPO / "train.py"), "elicit", "--db", str(db), "--queue", "--port", "0",
+           "--no-comprehension-check", "--condition", "sum-of-rewards", "--token", "k" * 20, "--no-access-log"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=REPO)
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        m = re.match(r"participant link: (http://localhost:\d+)/", line)
+        if m:
+            return proc, m.group(1)
+    raise AssertionError(f"the server did not start (exit {proc.wait()})")
+
+
+def loop_command(db: Path, out: Path, teacher: str = "human") -> list[str]:
+    cmd = [sys.executable, str(REPO / "train.py"), "online", "--teacher", teacher, "--out", str(out),
+           "--queries", "8", "--n-rounds", "2", "--methods", "uniform_partial_return", "--n-members", "1", "--seeds", "1"]  # fmt: skip
+    return cmd + (["--queue", str(db), "--poll-seconds", "0.05"] if teacher == "human" else [])
+
+
+def wait_for(condition: Any, what: str, timeout_s: float = 240.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+@pytest.mark.slow
+def test_the_two_commands_survive_kill_9_of_the_loop_and_of_the_server(tmp_path: Path) -> None:
+    """`train.py online --teacher human` and `train.py elicit --queue` as real processes; both are
+    killed with SIGKILL in the middle of round 1 and started again; nothing is lost or asked twice."""
+    db, out = tmp_path / "study.sqlite", tmp_path / "human"
+    server, base = start_server(db)
+    loop = subprocess.Popen(
+        loop_command(db, out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO
+    )
+    procs = [server, loop]
+    try:
+        client = HttpClient(base)
+        person = Person(SimpleNamespace(test_client=lambda: client), budget=2 + 2)
+        person.start()
+        wait_for(lambda: person.peeked is not None and (loop_dir(out) / "labels" / "round_0000.npz").is_file(),
+                 "round 0 answered and 2 of round 1")  # fmt: skip
+        loop.send_signal(signal.SIGKILL)
+        server.send_signal(signal.SIGKILL)
+        loop.wait(30)
+        server.wait(30)
+        assert rows(db, "SELECT COUNT(*) FROM answers") == [(4,)]  # every acknowledged answer is there
+        server, client.base = start_server(db)
+        person.budget = None
+        loop = subprocess.Popen(
+            loop_command(db, out), stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO
+        )
+        procs = [server, loop]
+        _, stderr = loop.communicate(timeout=300)
+        assert loop.returncode == 0, stderr[-2000:]
+        person.stop.set()
+        person.join(30)
+        assert person.failure is None
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait(30)
+    assert rows(db, "SELECT COUNT(*), COUNT(DISTINCT pair_id) FROM answers") == [(8, 8)]
+    assert sorted(person.shown) == list(range(8))
+    assert rows(db, "SELECT COUNT(*) FROM queue_batches WHERE closed_at IS NOT NULL") == [(2,)]
+    synthetic = tmp_path / "synthetic"
+    assert (
+        subprocess.run(
+            loop_command(db, synthetic, "partial_return"), cwd=REPO, capture_output=True
+        ).returncode
+        == 0
+    )
+    assert read_json(out / "results.json")["methods"] == read_json(synthetic / "results.json")["methods"]
