@@ -24,7 +24,7 @@ from elicit_helpers import TOKEN, correct_check, rows
 
 import train
 from delivery_env import compile_board, delivery_task
-from elicitation import create_app
+from elicitation import condition_dataset, create_app
 from elicitation.queue import QueuePairs, StudyQueue
 from rlhf.experiments.online import OnlineSettings, run_online
 from rlhf.io import read_json, read_npz
@@ -296,6 +296,15 @@ def test_pages_serve_queue_pairs_one_at_a_time(tmp_path: Path) -> None:
     assert client.post(f"/p/{token}/answer", data={"pair": "0", "choice": "left"}).status_code == 303
     assert "Pair 2 of 100" in client.get(f"/p/{token}").get_data(as_text=True)
     assert queue.answers("12" * 16).answered.tolist() == [True, False]
+    summary = client.get(f"/summary?token={TOKEN}").get_data(as_text=True)
+    assert "2 posted in\n  1 rounds (1 open), 1\n  answered" in summary
+    api = client.get("/api/summary", headers={"Authorization": f"Bearer {TOKEN}"}).get_json()
+    assert api["queue"] == {"batches_open": 1, "batches_closed": 0, "pairs": 2, "pairs_answered": 1}
+    (shown,) = rows(db, "SELECT swapped FROM assignments WHERE pair_id = 0")
+    ds = condition_dataset(db, "sum-of-rewards")  # the export is the same as for a pool study
+    left = second if shown[0] else first
+    np.testing.assert_array_equal(ds.first.states, left.states[:1])
+    assert ds.labels.tolist() == [1.0]
 
 
 def test_commands_refuse_a_human_teacher_without_a_queue_and_serve_one(tmp_path: Path, capsys) -> None:
