@@ -25,8 +25,8 @@ Researcher pages, behind the start-up token (``?token=`` or ``Authorization: Bea
 Refusals: 400 malformed body (not JSON, nested too deep, unknown fields), a choice outside the four
 or a ``Host`` not in ``allowed_hosts``; 403 forged participant id / missing token / check not passed /
 a state-changing request from a foreign ``Origin`` or ``Referer``; 404 unknown pair; 409 second answer
-to a pair or an answer out of order; 410 a queue pair the online loop no longer asks; 413 body over ``max_content_length``; 415 a JSON endpoint called
-without ``Content-Type: application/json``; 429 too many new participants (with ``Retry-After``). A
+to a pair or an answer out of order; 410 a queue pair the online loop no longer asks; 413 body over
+``max_content_length``; 415 a JSON endpoint called without ``Content-Type: application/json``; 429 too many new participants (with ``Retry-After``). A
 refused request stores nothing.
 """
 
@@ -192,7 +192,9 @@ def create_app(
     if not isinstance(token, str) or len(token) < 16:
         raise ValueError("token: expected a secret of at least 16 characters (see secrets.token_urlsafe)")
     queue = isinstance(pairs, QueuePairs)
-    if not 1 <= n_pairs <= (10**6 if queue else len(pairs)):
+    if queue and n_pairs < 1:
+        raise ValueError(f"n_pairs: expected at least 1, got {n_pairs}")
+    if isinstance(pairs, PairPool) and not 1 <= n_pairs <= len(pairs):
         raise ValueError(f"n_pairs: expected 1..{len(pairs)} (the pool's size), got {n_pairs}")
     if max_content_length < 1024:
         raise ValueError(f"max_content_length: expected at least 1024 bytes, got {max_content_length}")
@@ -506,7 +508,7 @@ def _new_participant(ids: dict[str, str | None]) -> store.Participant:
     return store.create_participant(
         _db(),
         conditions=s.conditions,
-        n_pool=0 if s.queue else len(s.pool),  # type: ignore[arg-type]
+        n_pool=len(s.pool) if isinstance(s.pool, PairPool) else 0,
         n_pairs=0 if s.queue else s.n_pairs,  # a queue study assigns pairs one at a time (next_pair)
         seed=s.seed,
         counterbalance=s.counterbalance,
