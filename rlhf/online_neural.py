@@ -181,12 +181,14 @@ class SB3RewardAgent:
         self.algorithm = make_algorithm(self.venv)
         self.shift = bool(shift)
         self.steps_trained = 0
+        """Env steps trained so far (SB3 completes its last rollout: PPO in multiples of
+        ``n_steps × n_envs``, DQN of ``train_freq × n_envs``)."""
 
     def improve(self, model: OnlineRewardModel, n_steps: int) -> None:
         self.venv.reward_fn = ActionValueReward(_reward_source(model, "SB3RewardAgent"), shift=self.shift)
         if n_steps > 0:
             self.algorithm.learn(total_timesteps=int(n_steps), reset_num_timesteps=False)
-            self.steps_trained += int(n_steps)
+            self.steps_trained = int(self.algorithm.num_timesteps)
 
     def policy(self) -> PolicyPredictor:
         return cast("PolicyPredictor", self.algorithm)
