@@ -19,9 +19,11 @@ split (the parameters with the lowest held-out loss are kept), an ensemble of ``
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, TypeVar, cast
 
 import gymnasium as gym
@@ -33,12 +35,25 @@ from stable_baselines3.common.logger import HumanOutputFormat, KVWriter, Logger
 from torch.optim.adam import adam as adam_update
 
 from rlhf.learners.base import resolve_device
-from rlhf.models import MLPScore, PairBatch, ScoreModel
-from rlhf.models.neural import ActionHeads, BellmanRegretScore, ScoreEnsemble, member_differences
+from rlhf.learners.neural_state import load_checked_state, restore_generator, training_record
+from rlhf.models import MLPScore, ScoreModel
+from rlhf.models.neural import ActionHeads, BellmanRegretScore, PackedPairs, PackedScores, ScoreEnsemble
 from rlhf.models.rollout_batch import ObservationEncoder, rollout_pairs
+from rlhf.persistence import (
+    ARRAYS_FILE,
+    STATE_FILE,
+    atomic_folder,
+    read_arrays,
+    read_config,
+    read_state_dict,
+    space_config,
+    space_from_config,
+    write_folder,
+)
 from rlhf.rollouts import RolloutPreferences
 
 __all__ = [
+    "NEURAL_FORMAT_VERSION",
     "GreedyActionPolicy",
     "NeuralAdvantageLearner",
     "NeuralLearner",
@@ -65,6 +80,10 @@ def discrete_actions(space: gym.Space[Any], where: str = "action_space") -> int:
 
 LearnerT = TypeVar("LearnerT", bound="NeuralLearner")
 
+NEURAL_FORMAT_VERSION = 1
+"""Version of the neural learners' saved folders (:meth:`NeuralLearner.save`)."""
+_SAVED_STATE = ("num_timesteps", "epochs_done_", "best_epoch_", "train_time_", "pair_epochs_per_second_")
+
 
 class _Adam:
     """Adam (betas 0.9, 0.999, eps 1e-8) by ``torch.optim.adam.adam``, the function ``Adam.step`` runs,
@@ -79,16 +98,12 @@ class _Adam:
         self.steps = [torch.zeros((), dtype=torch.float32, device=p.device) for p in self.params]
         self.fused = all(p.device.type in ("cpu", "cuda") for p in self.params)
 
-    def zero_grad(self) -> None:
-        for p in self.params:
-            p.grad = None
-
-    def step(self) -> None:
-        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in self.params]
+    def step(self, grads: Sequence[torch.Tensor]) -> None:
+        """One update of ``params`` by ``grads`` (one per parameter, in order)."""
         with torch.no_grad():
             adam_update(
                 self.params,
-                grads,
+                list(grads),
                 self.exp_avgs,
                 self.exp_avg_sqs,
                 [],
@@ -176,6 +191,8 @@ class NeuralLearner:
             raise ValueError(f"num_threads: expected None or >= 1, got {num_threads}")
         self.encoder = ObservationEncoder.from_space(observation_space, fourier_features)
         self.n_actions = discrete_actions(action_space)
+        self.observation_space, self.action_space = observation_space, action_space
+        self.fourier_features = int(fourier_features)
         self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
         self.n_members, self.bootstrap, self.beta = int(n_members), bool(bootstrap), float(beta)
         self.learning_rate, self.batch_size, self.n_epochs = (
@@ -218,9 +235,16 @@ class NeuralLearner:
         n_val = min(n_val, n - 1)
         return perm[n_val:].to(self.device), perm[:n_val].to(self.device)
 
-    def _loss(self, pairs: PairBatch, weights: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def _packed(self) -> PackedScores:
+        if not isinstance(self.model, PackedScores):
+            raise TypeError(f"{type(self).__name__}: its model does not score PackedPairs")
+        return self.model
+
+    def _loss(
+        self, scorer: PackedScores, pairs: PackedPairs, weights: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """(mean member cross-entropy + penalty + L2, mean logits (N,) detached)."""
-        diffs, penalty = member_differences(self.model, pairs)
+        diffs, penalty = scorer.packed_member_differences(pairs)
         logits = self.beta * diffs
         labels = pairs.labels.expand_as(logits)
         loss = F.binary_cross_entropy_with_logits(logits, labels, weight=weights) + penalty
@@ -228,23 +252,26 @@ class NeuralLearner:
             loss = loss + 0.5 * self.weight_decay * sum((p**2).sum() for p in self.model.parameters())
         return loss, logits.detach().mean(dim=0)
 
-    def _evaluate(self, pairs: PairBatch, chunk: int = 65_536) -> tuple[float, float]:
+    def _evaluate(self, pairs: PackedPairs, chunk: int = 65_536) -> tuple[float, float]:
         """(objective, accuracy on non-tied labels) of ``pairs``, without gradients."""
         total, correct, decided = 0.0, 0, 0
+        scorer = self._packed()
         with torch.no_grad():
             for lo in range(0, len(pairs), chunk):
-                rows = torch.arange(lo, min(lo + chunk, len(pairs)), device=self.device)
-                part = pairs[rows]
-                loss, logits = self._loss(part, None)
+                part = pairs.rows(torch.arange(lo, min(lo + chunk, len(pairs)), device=self.device))
+                loss, logits = self._loss(scorer, part, None)
                 total += float(loss) * len(part)
                 mask = part.labels != 0.5
                 correct += int(((logits > 0) == (part.labels > 0.5))[mask].sum())
                 decided += int(mask.sum())
         return total / len(pairs), correct / decided if decided else math.nan
 
+    def _pack(self, prefs: RolloutPreferences) -> PackedPairs:
+        return PackedPairs.from_pairs(rollout_pairs(prefs, self.encoder, self.device))
+
     def learn(self: LearnerT, prefs: RolloutPreferences) -> LearnerT:
         """Fit the model to ``prefs`` (continuing from the current parameters); returns ``self``."""
-        pairs = rollout_pairs(prefs, self.encoder, self.device)
+        pairs = self._pack(prefs)
         previous = torch.get_num_threads()
         if self.num_threads is not None:
             torch.set_num_threads(self.num_threads)
@@ -254,29 +281,28 @@ class NeuralLearner:
             torch.set_num_threads(previous)
         return self
 
-    def _train(self, pairs: PairBatch) -> None:
+    def _train(self, pairs: PackedPairs) -> None:
         train_rows, val_rows = self._split(len(pairs))
-        train, val = pairs[train_rows], (pairs[val_rows] if val_rows.numel() else None)
+        train, val = pairs.rows(train_rows), (pairs.rows(val_rows) if val_rows.numel() else None)
         n, k = len(train), self.n_members
         weights = None
         if k > 1 and self.bootstrap:
             rates = torch.ones(k, n, dtype=torch.float64)
             weights = torch.poisson(rates, generator=self.generator).to(self.device)
+        scorer = self._packed()
         opt = _Adam(list(self.model.parameters()), self.learning_rate)
         best_state, best_loss, stale = None, math.inf, 0
         start = time.perf_counter()
         for epoch in range(1, self.n_epochs + 1):
             perm = torch.randperm(n, generator=self.generator).to(self.device)
-            running = 0.0
+            running = torch.zeros((), dtype=torch.float64, device=self.device)
             for lo in range(0, n, self.batch_size):
                 rows = perm[lo : lo + self.batch_size]
-                loss, _ = self._loss(train[rows], None if weights is None else weights[:, rows])
-                opt.zero_grad()
-                loss.backward()  # type: ignore[no-untyped-call]
-                opt.step()
-                running += float(loss.detach()) * int(rows.numel())
-                self.num_timesteps += int(rows.numel())
-            record = {"epoch": float(epoch), "train_loss": running / n}
+                loss, _ = self._loss(scorer, train.rows(rows), None if weights is None else weights[:, rows])
+                opt.step(torch.autograd.grad(loss, opt.params))
+                running += loss.detach() * rows.numel()
+            self.num_timesteps += n
+            record = {"epoch": float(epoch), "train_loss": float(running) / n}
             if val is not None:
                 record["val_loss"], record["val_accuracy"] = self._evaluate(val)
             self.history_.append(record)
@@ -328,10 +354,108 @@ class NeuralLearner:
 
     def predict_proba(self, prefs: RolloutPreferences) -> NDArray[np.float64]:
         """``(N,)``: the model's ``P(first ≻ second)`` (Eq. 8) for the pairs of ``prefs`` (labels unused)."""
-        pairs = rollout_pairs(prefs, self.encoder, self.device)
+        pairs = self._pack(prefs)
         with torch.no_grad():
-            diffs, _ = member_differences(self.model, pairs)
+            diffs, _ = self._packed().packed_member_differences(pairs)
         return torch.sigmoid(self.beta * diffs.mean(dim=0)).cpu().numpy()
+
+    # ------------------------------------------------------------------ persistence
+    def _params(self) -> dict[str, Any]:
+        """The constructor's keyword arguments that rebuild this learner (JSON-able)."""
+        return {
+            "hidden_sizes": list(self.hidden_sizes),
+            "fourier_features": self.fourier_features,
+            "n_members": self.n_members,
+            "bootstrap": self.bootstrap,
+            "beta": self.beta,
+            "learning_rate": self.learning_rate,
+            "batch_size": self.batch_size,
+            "n_epochs": self.n_epochs,
+            "validation_fraction": self.validation_fraction,
+            "patience": self.patience,
+            "weight_decay": self.weight_decay,
+            "seed": self.seed,
+            "num_threads": self.num_threads,
+        }
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write the folder ``path`` (:mod:`rlhf.persistence`): ``config.json`` (class, version, spaces,
+        settings, training record), ``model.pt`` (the ``state_dict``, ensemble members included) and
+        ``arrays.npz`` (the spaces' bounds and the random generator's state, so a loaded learner's next
+        :meth:`learn` draws what this one's would). Returns ``path``."""
+        obs_desc, obs_arrays = space_config(self.observation_space, "observation_space")
+        act_desc, act_arrays = space_config(self.action_space, "action_space")
+        config = {
+            "class": type(self).__name__,
+            "format_version": NEURAL_FORMAT_VERSION,
+            "observation_space": obs_desc,
+            "action_space": act_desc,
+            "params": self._params(),
+            "state": {name: getattr(self, name) for name in _SAVED_STATE}
+            | {
+                "best_val_loss_": self.best_val_loss_,
+                # JSON has no NaN (e.g. val_accuracy when every held-out label is a tie): null
+                "history_": [
+                    {k: v if math.isfinite(v) else None for k, v in h.items()} for h in self.history_
+                ],
+            },
+        }
+        arrays = {**obs_arrays, **act_arrays, "generator_state": self.generator.get_state().numpy()}
+        with atomic_folder(path) as folder:
+            write_folder(folder, config, arrays, self.model.state_dict())
+        return Path(path)
+
+    @classmethod
+    def load(
+        cls: type[LearnerT],
+        path: str | os.PathLike[str],
+        device: str | torch.device = "auto",
+        logger: Logger | None = None,
+    ) -> LearnerT:
+        """A learner written by :meth:`save`. ``NeuralLearner.load`` takes any of the neural learners
+        (the saved class decides); ``NeuralRegretLearner.load`` refuses another class.
+
+        Raises:
+            ValueError: one line naming the file, for a missing, corrupt or hostile folder: another
+                class or format version, settings the constructor refuses, a ``state_dict`` whose names,
+                shapes or dtypes do not fit the saved settings or that holds non-finite numbers, a
+                pickle anywhere (``model.pt`` is read with ``torch.load(weights_only=True)``, the
+                arrays with ``allow_pickle=False``).
+        """
+        path = Path(path)
+        classes = {c.__name__: c for c in _neural_classes() if issubclass(c, cls)}
+        config = read_config(path, sorted(classes), NEURAL_FORMAT_VERSION)
+        params, state = config.get("params"), config.get("state")
+        if not isinstance(params, dict) or not isinstance(state, dict):
+            raise ValueError(f"{path / 'config.json'}: expected 'params' and 'state' objects")
+        spaces_names = ("observation_space", "action_space")
+        boxes = [
+            n for n in spaces_names if isinstance(config.get(n), dict) and config[n].get("type") == "Box"
+        ]
+        arrays = read_arrays(path, ["generator_state", *(f"{n}_{b}" for n in boxes for b in ("low", "high"))])
+        where = str(path / "config.json")
+        spaces = [space_from_config(config.get(n), arrays, n, where) for n in spaces_names]
+        target = classes[config["class"]]
+        try:
+            learner = target(*spaces, device=device, logger=logger, **params)
+        except (TypeError, ValueError) as e:
+            first = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise ValueError(f"{where}: the saved params do not fit {target.__name__} ({first})") from None
+        load_checked_state(learner.model, read_state_dict(path, learner.device), path / STATE_FILE)
+        for name, value in training_record(state, _SAVED_STATE, where).items():
+            setattr(learner, name, value)
+        restore_generator(learner.generator, arrays["generator_state"], str(path / ARRAYS_FILE))
+        return learner
+
+
+def _neural_classes() -> list[type[NeuralLearner]]:
+    out: list[type[NeuralLearner]] = [NeuralLearner]
+    todo = [NeuralLearner]
+    while todo:
+        for sub in todo.pop().__subclasses__():
+            out.append(sub)
+            todo.append(sub)
+    return out
 
 
 class NeuralRewardLearner(NeuralLearner):
@@ -369,7 +493,8 @@ class NeuralRegretLearner(NeuralLearner):
         consistency_weight: float = 1.0,
         **kwargs: Any,
     ) -> None:
-        self.gamma, self.temperature, self.consistency_weight = gamma, temperature, consistency_weight
+        self.gamma, self.temperature = float(gamma), float(temperature)
+        self.consistency_weight = float(consistency_weight)
         super().__init__(observation_space, action_space, **kwargs)
 
     def _build_member(self) -> ScoreModel:
@@ -382,6 +507,14 @@ class NeuralRegretLearner(NeuralLearner):
             consistency_weight=self.consistency_weight,
             generator=self.generator,
         )
+
+    def _params(self) -> dict[str, Any]:
+        return {
+            **super()._params(),
+            "gamma": self.gamma,
+            "temperature": self.temperature,
+            "consistency_weight": self.consistency_weight,
+        }
 
     def q_values(self, observations: Any) -> NDArray[np.float64]:
         """``(n, A)``: the learned ``Q ≈ Q*_r̂`` (mean over members)."""
@@ -424,3 +557,13 @@ class GreedyActionPolicy:
         batch = obs[None] if single else obs
         actions = np.argmax(np.asarray(self.values(batch)), axis=-1).astype(np.int64)
         return (actions.reshape(()) if single else actions), state
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str], device: str | torch.device = "auto") -> GreedyActionPolicy:
+        """``argmax_a Â*(o, a)`` of a :class:`NeuralAdvantageLearner` saved at ``path`` (the same as
+        ``NeuralAdvantageLearner.load(path).greedy_policy()``).
+
+        Raises:
+            ValueError: as :meth:`NeuralLearner.load`; a folder of another learner class.
+        """
+        return NeuralAdvantageLearner.load(path, device=device).greedy_policy()
