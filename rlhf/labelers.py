@@ -29,9 +29,10 @@ Labelers are callables ``(first, second) -> labels (N,)`` with ``labels = P(firs
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, Union
 
 import numpy as np
+import scipy.sparse as sp
 import scipy.special
 from numpy.typing import NDArray
 
@@ -79,6 +80,76 @@ def _reward_weights(arrays: MDPArrays, reward_weights: NDArray[np.float64] | Non
     return np.asarray(reward_weights, dtype=np.float64)
 
 
+@dataclass(frozen=True, eq=False)
+class TransitionReward:
+    """The true reward of realised transitions, ``r(s, a, s') = φ(s, a, s')ᵀ w``, read on demand.
+
+    It holds the MDP (its transitions) and ``w``, never an ``(S, A, S)`` tensor, so its memory grows with
+    the number of transitions, not with ``S²``: a 10,000-state board's dense ``(S, A, S, K)`` features
+    would take 19 GB. φ is the MDP's realised features (:meth:`rlhf.types.MDPArrays.transition_features`:
+    the MDP's ``features(s, a, s')`` where it declares them, else its ``feature_matrix``), zero for
+    transitions from absorbing states, so every value equals ``(feature_matrix @ w)[s, a, s']``.
+    """
+
+    mdp: MDPArrays = field(repr=False)
+    """The MDP whose features are read."""
+    weights: NDArray[np.float64] = field(repr=False)
+    """``(K,)``: w."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.mdp, MDPArrays):
+            raise ValueError(
+                f"TransitionReward: mdp must be MDPArrays (rlhf.types.as_tabular_mdp), got {type(self.mdp).__name__}"
+            )
+        w = np.asarray(self.weights, dtype=np.float64)
+        if w.shape != (self.mdp.n_features,) or not np.all(np.isfinite(w)):
+            raise ValueError(
+                f"reward_weights: expected {self.mdp.n_features} finite numbers, got shape {w.shape}"
+            )
+        object.__setattr__(self, "weights", readonly(w, np.float64))
+
+    @property
+    def n_states(self) -> int:
+        return self.mdp.n_states
+
+    @property
+    def n_actions(self) -> int:
+        return self.mdp.n_actions
+
+    def __call__(
+        self, state: NDArray[np.int64], action: NDArray[np.int64], next_state: NDArray[np.int64]
+    ) -> NDArray[np.float64]:
+        """``(...)``: r(s, a, s') for index arrays of one shape."""
+        r: NDArray[np.float64] = self.mdp.transition_features(state, action, next_state) @ self.weights
+        return r
+
+    def returns(self, segments: Segments) -> NDArray[np.float64]:
+        """``(N,)``: Σ_t r(s_t, a_t, s_{t+1}) over each segment's realised transitions (Eq. 2)."""
+        states = segments.states
+        out: NDArray[np.float64] = self(states[:, :-1], segments.actions, states[:, 1:]).sum(axis=1)
+        return out
+
+    def expected(self) -> NDArray[np.float64]:
+        """``(S, A)``: ``R(s, a) = Σ_s' P(s'|s, a) r(s, a, s')``, summed over the non-zeros of ``P`` only."""
+        s_count, a_count = self.n_states, self.n_actions
+        p = self.mdp.transition
+        if sp.issparse(p):
+            coo = sp.coo_matrix(p)
+            rows, cols, probs = coo.row.astype(np.int64), coo.col.astype(np.int64), coo.data
+        else:
+            flat = np.asarray(p).reshape(s_count * a_count, s_count)
+            rows, cols = np.nonzero(flat)
+            probs = flat[rows, cols]
+        r = self(rows // a_count, rows % a_count, cols)
+        expected = np.bincount(rows, weights=probs * r, minlength=s_count * a_count).astype(np.float64)
+        return expected.reshape(s_count, a_count)
+
+
+RealisedReward = Union[NDArray[np.float64], TransitionReward]
+"""A reward of realised transitions: an ``(S, A, S)`` tensor, an ``(S, A)`` table (deterministic MDPs) or
+a :class:`TransitionReward`."""
+
+
 def _check_segments(segments: Segments, n_states: int, n_actions: int, name: str = "segments") -> None:
     if not isinstance(segments, Segments):
         raise ValueError(f"{name}: expected Segments, got {type(segments).__name__}")
@@ -88,14 +159,17 @@ def _check_segments(segments: Segments, n_states: int, n_actions: int, name: str
         raise ValueError(f"{name}: {e}") from None
 
 
-def partial_return(segments: Segments, reward: NDArray[np.float64]) -> NDArray[np.float64]:
+def partial_return(segments: Segments, reward: RealisedReward) -> NDArray[np.float64]:
     """Partial return ``Σ_t r(s_t, a_t, s_{t+1})`` (Eq. 2), undiscounted, ``(N,)``.
 
     Args:
         segments: ``N`` segments.
-        reward: ``(S, A, S)`` reward of each realised transition, or an ``(S, A)`` table ``r(s, a)``
-            (equal to the realised reward only on deterministic MDPs).
+        reward: a :class:`TransitionReward`, an ``(S, A, S)`` reward of each realised transition, or an
+            ``(S, A)`` table ``r(s, a)`` (equal to the realised reward only on deterministic MDPs).
     """
+    if isinstance(reward, TransitionReward):
+        _check_segments(segments, reward.n_states, reward.n_actions)
+        return reward.returns(segments)
     r = np.asarray(reward, dtype=np.float64)
     if r.ndim == 3 and r.shape[0] == r.shape[2]:
         _check_segments(segments, r.shape[0], r.shape[1])
@@ -122,7 +196,7 @@ def regret(segments: Segments, advantages: NDArray[np.float64]) -> NDArray[np.fl
 
 
 def regret_deterministic(
-    segments: Segments, reward: NDArray[np.float64], values: NDArray[np.float64]
+    segments: Segments, reward: RealisedReward, values: NDArray[np.float64]
 ) -> NDArray[np.float64]:
     """Regret, deterministic form (Eqs. 3–4): ``V*(s_0) − (Σ_t r_t + V*(s_L))``, ``(N,)``.
 
@@ -131,15 +205,16 @@ def regret_deterministic(
 
     Args:
         segments: ``N`` segments.
-        reward: ``(S, A, S)`` (or ``(S, A)``) true reward, as in :func:`partial_return`.
+        reward: the true reward, as in :func:`partial_return`.
         values: ``(S,)`` optimal values V* (0 on terminal states).
     """
     v = np.asarray(values, dtype=np.float64)
     if v.ndim != 1:
         raise ValueError(f"values: expected shape (S,), got {v.shape}")
     pr = partial_return(segments, reward)
-    if np.asarray(reward).shape[0] != v.shape[0]:
-        raise ValueError(f"values: expected shape ({np.asarray(reward).shape[0]},), got {v.shape}")
+    s_count = reward.n_states if isinstance(reward, TransitionReward) else np.asarray(reward).shape[0]
+    if s_count != v.shape[0]:
+        raise ValueError(f"values: expected shape ({s_count},), got {v.shape}")
     return v[segments.start_states] - (pr + v[segments.end_states])
 
 
@@ -147,11 +222,12 @@ def regret_deterministic(
 class SegmentStatistics:
     """The exact quantities of one MDP under one reward that segment statistics need.
 
-    Build it with :meth:`from_mdp`; arrays are read-only.
+    Build it with :meth:`from_mdp`; arrays are read-only. Memory grows with the MDP's transitions, not
+    with ``S²``: the realised reward is read from the MDP's features on demand (:class:`TransitionReward`).
     """
 
-    reward: NDArray[np.float64] = field(repr=False)
-    """``(S, A, S)``: r(s, a, s') (zero from terminal states)."""
+    reward: TransitionReward = field(repr=False)
+    """r(s, a, s') of realised transitions (zero from terminal states)."""
     values: NDArray[np.float64] = field(repr=False)
     """``(S,)``: V* at :attr:`gamma`."""
     advantages: NDArray[np.float64] = field(repr=False)
@@ -163,16 +239,17 @@ class SegmentStatistics:
     """γ = 1: V* = +∞ somewhere (a loop that pays reward), see :class:`rlhf.planning.ValueIterationResult`."""
 
     def __post_init__(self) -> None:
-        r = np.asarray(self.reward)
-        if r.ndim != 3 or r.shape[0] != r.shape[2]:
-            raise ValueError(f"SegmentStatistics: reward must be (S, A, S), got {r.shape}")
-        s, a, _ = r.shape
+        if not isinstance(self.reward, TransitionReward):
+            raise ValueError(
+                f"SegmentStatistics: reward must be a TransitionReward, got {type(self.reward).__name__}"
+            )
+        s, a = self.reward.n_states, self.reward.n_actions
         if np.shape(self.values) != (s,) or np.shape(self.advantages) != (s, a):
             raise ValueError(
                 f"SegmentStatistics: expected values ({s},) and advantages ({s}, {a}), got "
                 f"{np.shape(self.values)} and {np.shape(self.advantages)}"
             )
-        for name in ("reward", "values", "advantages"):
+        for name in ("values", "advantages"):
             object.__setattr__(self, name, readonly(getattr(self, name), np.float64))
 
     @classmethod
@@ -184,26 +261,22 @@ class SegmentStatistics:
     ) -> SegmentStatistics:
         """From any :class:`~rlhf.types.TabularMDP` (``reward_weights`` default: ``mdp.reward_weights``).
 
-        ``r = feature_matrix @ w``; V*, A* by :func:`rlhf.planning.value_iteration` on the expected reward
-        ``R(s, a) = Σ_s' P(s'|s,a) r(s, a, s')`` (exact linear-solve finish for γ < 1).
+        ``r = φ(s, a, s')ᵀ w``; V*, A* by :func:`rlhf.planning.value_iteration` on the expected reward
+        ``R(s, a) = Σ_s' P(s'|s,a) r(s, a, s')`` (exact linear-solve finish for γ < 1), on the MDP's
+        sparse transitions where it offers them.
         """
         arrays = as_tabular_mdp(mdp)
-        w = _reward_weights(arrays, reward_weights)
-        reward = transition_rewards(mdp.feature_matrix, w)
-        p = np.asarray(mdp.transition_matrix, dtype=np.float64)
-        if p.shape != reward.shape:
-            raise ValueError(f"transition_matrix: expected shape {reward.shape}, got {p.shape}")
-        reward_matrix = (p * reward).sum(axis=2)
-        res = value_iteration(arrays.transition, reward_matrix, arrays.terminal_mask, gamma)
+        reward = TransitionReward(arrays, _reward_weights(arrays, reward_weights))
+        res = value_iteration(arrays.transition, reward.expected(), arrays.terminal_mask, gamma)
         return cls(reward, res.values, res.advantages, float(gamma), bool(res.converged), bool(res.diverged))
 
     @property
     def n_states(self) -> int:
-        return int(self.reward.shape[0])
+        return self.reward.n_states
 
     @property
     def n_actions(self) -> int:
-        return int(self.reward.shape[1])
+        return self.reward.n_actions
 
     def partial_return(self, segments: Segments) -> NDArray[np.float64]:
         """``(N,)``: Σ_t r_t (Eq. 2)."""
@@ -320,15 +393,18 @@ class PartialReturnLabeler(_Labeler):
     """Labels by partial return (Eq. 2): ``Δ = Σ_σ1 r − Σ_σ2 r``.
 
     Args:
-        reward: ``(S, A, S)`` true reward of each transition (or ``(S, A)`` on deterministic MDPs).
+        reward: the true reward of each transition: a :class:`TransitionReward` (what :meth:`from_mdp`
+            builds), an ``(S, A, S)`` tensor, or an ``(S, A)`` table on deterministic MDPs.
         noise, beta, rng, tie_tol: see the module docstring.
     """
 
-    reward: NDArray[np.float64] = field(repr=False)
-    """``(S, A, S)`` (or ``(S, A)``): the true reward."""
+    reward: RealisedReward = field(repr=False)
+    """A :class:`TransitionReward`, or an ``(S, A, S)`` (or ``(S, A)``) array: the true reward."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if isinstance(self.reward, TransitionReward):
+            return
         r = np.asarray(self.reward, dtype=np.float64)
         if not ((r.ndim == 3 and r.shape[0] == r.shape[2]) or r.ndim == 2) or r.size == 0:
             raise ValueError(f"PartialReturnLabeler: reward must be (S, A, S) or (S, A), got shape {r.shape}")
@@ -348,16 +424,15 @@ class PartialReturnLabeler(_Labeler):
         rng: np.random.Generator | None = None,
         tie_tol: float = DEFAULT_TIE_TOL,
     ) -> PartialReturnLabeler:
-        """From any TabularMDP: ``r = feature_matrix @ w`` (``w`` default: ``mdp.reward_weights``).
+        """From any TabularMDP: ``r = φ(s, a, s')ᵀ w`` read on demand (``w`` default: ``mdp.reward_weights``).
 
         ``gamma`` is accepted so both labelers share one signature; it is unused (partial return is
         undiscounted, Eq. 2).
         """
         del gamma
-        w = _reward_weights(as_tabular_mdp(mdp), reward_weights)
-        return cls(
-            transition_rewards(mdp.feature_matrix, w), noise=noise, beta=beta, rng=rng, tie_tol=tie_tol
-        )
+        arrays = as_tabular_mdp(mdp)
+        reward = TransitionReward(arrays, _reward_weights(arrays, reward_weights))
+        return cls(reward, noise=noise, beta=beta, rng=rng, tie_tol=tie_tol)
 
     def scores(self, segments: Segments) -> NDArray[np.float64]:
         """``(N,)``: partial return."""
