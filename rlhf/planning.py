@@ -234,6 +234,53 @@ def warm_policy_iteration(
     return PolicyIterationResult(q, acts, False, residual)
 
 
+def warm_policy_iterations(
+    solver: PolicySolver,
+    rewards: NDArray[np.float64],
+    actions: NDArray[np.int64],
+    max_iter: int,
+) -> list[PolicyIterationResult]:
+    """:func:`warm_policy_iteration` for ``B`` reward tables ``rewards (B, S, A)`` at once, from
+    ``actions (B, S)``, on the solver's MDP (its terminal mask and γ).
+
+    Each table goes through exactly the rounds it would alone, and gets the same result to the last bit:
+    only the work is shared — the still-improving tables' policies are evaluated in one batched solve
+    (:meth:`~rlhf.policy_solver.PolicySolver.evaluate_many`) and their next values in one sparse
+    product, which is what makes planning many random rewards (a policy set Π) cheap.
+    """
+    term, gamma = solver.terminal_mask, solver.gamma
+    r = np.array(rewards, dtype=np.float64)
+    r[:, term] = 0.0
+    acts = np.array(actions, dtype=np.int64)
+    q = r.copy()
+    residual = np.full(r.shape[0], np.inf)
+    done = np.zeros(r.shape[0], dtype=bool)
+    active = np.arange(r.shape[0])
+    for _ in range(max_iter):
+        if active.size == 0:
+            break
+        v = solver.evaluate_many(acts[active], r[active])  # (b, S)
+        qa = r[active] + gamma * np.moveaxis(solver.expected_next(np.ascontiguousarray(v.T)), 2, 0)
+        qa[:, term] = 0.0
+        q[active] = qa
+        best = np.ascontiguousarray(np.moveaxis(qa, 2, 0)).argmax(axis=0)  # (b, S), first index on ties
+        now = acts[active]
+        gain = (
+            np.take_along_axis(qa, best[:, :, None], axis=2) - np.take_along_axis(qa, now[:, :, None], axis=2)
+        )[:, :, 0]
+        residual[active] = gain.max(axis=1)
+        scale = np.maximum(1.0, np.abs(qa).max(axis=(1, 2)))
+        improve = gain > 1e-12 * scale[:, None]
+        stable = ~improve.any(axis=1)
+        done[active[stable]] = True
+        acts[active] = np.where(improve, best, now)
+        active = active[~stable]
+    return [
+        PolicyIterationResult(q[i], acts[i].copy(), bool(done[i]), float(residual[i]))
+        for i in range(r.shape[0])
+    ]
+
+
 def policy_iteration(
     transition_matrix: Transition,
     reward_matrix: NDArray[np.float64],

@@ -127,6 +127,19 @@ class PolicySolver:
         values: NDArray[np.float64] = self.solve(pi, r_pi[None])[0]
         return values
 
+    def evaluate_many(self, actions: NDArray[np.int64], rewards: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``V (B, S)`` of ``B`` deterministic policies ``actions (B, S)`` for reward tables ``rewards (B, S, A)``.
+
+        Policy by policy the same numbers as :meth:`evaluate_actions`, in one batched solve.
+        """
+        n_pol, s_count = actions.shape
+        r_pi = np.take_along_axis(rewards, actions[:, :, None], axis=2)[:, :, 0]
+        if not self.dense and self.successor is not None and self.gamma < 1.0:
+            return self.functional_solve_many(actions, r_pi)
+        pi = np.zeros((n_pol, s_count, self.n_actions))
+        np.put_along_axis(pi, actions[:, :, None], 1.0, axis=2)
+        return self.solve(pi, r_pi)
+
     # ------------------------------------------------------------------ systems
     def system(self, policy: NDArray[np.float64]) -> sp.csc_matrix:
         """``I − γ P_π`` on the non-terminal states, CSC, for one ``(S, A)`` policy."""
@@ -232,6 +245,33 @@ class PolicySolver:
             g *= g
         out: NDArray[np.float64] = acc.reshape(np.shape(rhs))
         return out
+
+    def functional_solve_many(
+        self, actions: NDArray[np.int64], rhs: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """``X (B, S)`` of :meth:`functional_solve` for ``B`` policies ``actions (B, S)`` and ``rhs (B, S)`` at once.
+
+        Every policy's numbers are those of :meth:`functional_solve`: the doubling rounds run until every
+        policy's sum is complete, and a round after a policy's own last one adds exact zeros to it (its
+        ``nxt`` is terminal everywhere, where ``acc`` is 0).
+        """
+        assert self.successor is not None
+        term = self.terminal_mask
+        nxt = self.successor[np.arange(self.n_states)[None] * self.n_actions + actions]
+        if term.any():
+            nxt[:, term] = np.flatnonzero(term)[0]
+        acc = np.array(rhs, dtype=np.float64)
+        acc[:, term] = 0.0
+        n_pol, s_count = acc.shape
+        flat_acc = acc.reshape(-1)  # a view: policy i's state s is entry i·S + s
+        flat_nxt = (nxt + np.arange(n_pol)[:, None] * s_count).reshape(-1)
+        term_flat = np.tile(term, n_pol)
+        g = self.gamma
+        while g >= 1e-20 and not bool(term_flat[flat_nxt].all()):
+            flat_acc += g * flat_acc[flat_nxt]
+            flat_nxt = flat_nxt[flat_nxt]
+            g *= g
+        return acc
 
 
 def _fingerprint(transition: Transition) -> tuple[Any, ...]:

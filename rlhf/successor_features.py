@@ -20,9 +20,10 @@ maximum-entropy optimal policy of the true reward.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -43,7 +44,7 @@ from rlhf.planning import (
     GREEDY_TIE_TOL,
     NonTerminatingPolicyError,
     max_entropy_optimal_policy,
-    warm_policy_iteration,
+    warm_policy_iterations,
 )
 from rlhf.policy_solver import PolicySolver, policy_solver
 
@@ -59,6 +60,9 @@ __all__ = [
 REFERENCE_WEIGHT_VALUES: tuple[float, ...] = (50.0, -50.0, 1.0, -1.0, -2.0, 0.0, -10.0, 10.0, 5.0)
 
 POLICY_SET_FORMAT_VERSION = 2
+
+_PLAN_BATCH = 32
+"""Random rewards planned together by :func:`generate_policy_set` (one batched policy iteration)."""
 
 
 def check_proper(p: Transition, pi: NDArray[np.float64], term: NDArray[np.bool_]) -> None:
@@ -269,6 +273,43 @@ class PolicySet:
             raise ValueError(f"{path}: {e}") from None
 
 
+def _draw_distinct(
+    plan: Callable[[list[NDArray[np.float64]]], list[NDArray[np.float64]]],
+    seen: set[bytes],
+    rng: np.random.Generator,
+    values: NDArray[np.float64],
+    k: int,
+    n_policies: int,
+    max_duplicates: int,
+) -> tuple[list[NDArray[np.float64]], list[NDArray[np.float64]]]:
+    """Draw weights ``(k,)`` from ``values`` and plan them until ``n_policies`` new policies or
+    ``max_duplicates`` repeats (of ``seen``): ``(policies, weights)`` kept.
+
+    Draws are planned a batch at a time from a copy of ``rng``; then ``rng`` itself makes exactly the
+    draws the one-at-a-time loop would have made, so it ends in the same state."""
+    kept: list[NDArray[np.float64]] = []
+    kept_w: list[NDArray[np.float64]] = []
+    duplicates = drawn = 0
+    ahead = copy.deepcopy(rng)
+    while len(kept) < n_policies and duplicates < max_duplicates:
+        batch = min(_PLAN_BATCH, (n_policies - len(kept)) + (max_duplicates - duplicates))
+        ws = [ahead.choice(values, size=k) for _ in range(batch)]
+        for w, pi in zip(ws, plan(ws)):
+            drawn += 1
+            key = pi.tobytes()
+            if key in seen:
+                duplicates += 1
+            else:
+                seen.add(key)
+                kept.append(pi)
+                kept_w.append(w)
+            if len(kept) == n_policies or duplicates == max_duplicates:
+                break
+    for _ in range(drawn):
+        rng.choice(values, size=k)
+    return kept, kept_w
+
+
 def generate_policy_set(
     transition: Transition,
     expected_features: NDArray[np.float64],
@@ -286,7 +327,9 @@ def generate_policy_set(
     Repeats: draw each of the K reward weights uniformly from ``weight_values``, plan exactly
     (policy iteration, γ), take the maximum-entropy optimal policy; keep it unless it equals a policy
     already kept or the maximum-entropy optimal policy of ``true_weights`` (these count as duplicates).
-    Stops with ``n_policies`` policies or after ``max_duplicates`` duplicates.
+    Stops with ``n_policies`` policies or after ``max_duplicates`` duplicates. (The draws are planned
+    in batches by :func:`rlhf.planning.warm_policy_iterations`; the set, and the state ``rng`` is left
+    in, are those of planning one draw at a time.)
 
     Args:
         transition: ``(S, A, S)`` dense or ``(S·A, S)`` sparse.
@@ -320,32 +363,20 @@ def generate_policy_set(
 
     solver = policy_solver(p, term, gamma)
 
-    def plan(w: NDArray[np.float64]) -> NDArray[np.float64]:
-        r = phi @ w
-        res = warm_policy_iteration(p, r, term, gamma, np.argmax(r, axis=1), 1000, solver)
-        if not res.converged:
+    def plan(ws: list[NDArray[np.float64]]) -> list[NDArray[np.float64]]:
+        r = np.stack([phi @ w for w in ws])  # each table as phi @ w alone (the same bits)
+        results = warm_policy_iterations(solver, r, np.argmax(r, axis=2), 1000)
+        if not all(res.converged for res in results):
             raise ValueError("generate_policy_set: policy iteration found no fixed point within 1000 rounds")
-        return max_entropy_optimal_policy(res.q_values, tie_tol)
+        return [max_entropy_optimal_policy(res.q_values, tie_tol) for res in results]
 
     seen: set[bytes] = set()
     if true_weights is not None:
         tw = np.asarray(true_weights, dtype=np.float64)
         if tw.shape != (k,):
             raise ValueError(f"true_weights: expected shape ({k},), got {tw.shape}")
-        seen.add(plan(tw).tobytes())
-    kept: list[NDArray[np.float64]] = []
-    kept_w: list[NDArray[np.float64]] = []
-    duplicates = 0
-    while len(kept) < n_policies and duplicates < max_duplicates:
-        w = rng.choice(values, size=k)
-        pi = plan(w)
-        key = pi.tobytes()
-        if key in seen:
-            duplicates += 1
-            continue
-        seen.add(key)
-        kept.append(pi)
-        kept_w.append(w)
+        seen.add(plan([tw])[0].tobytes())
+    kept, kept_w = _draw_distinct(plan, seen, rng, values, k, n_policies, max_duplicates)
     if not kept:
         raise ValueError("generate_policy_set: every drawn policy was a duplicate or the true optimal policy")
     return PolicySet(np.stack(kept), np.stack(kept_w), gamma)
