@@ -15,9 +15,11 @@ Units:
   full-batch steps (the reference: 800 × 512-pair minibatch steps), r̂'s max-entropy policy scored.
 * ``board30``: a 30×30 random board: the policy set (the reference's rule: ≤ 100 policies, stop after 100
   duplicates), then successor features (ψ_V and ψ_Q) of 100 policies (Π's plus random stochastic ones).
-* ``board100``: a 100×100 random board (10,000 states; ``--board`` sets the side), 1000 labels, 6-feature
-  SF regret fit end to end. (At 100×100 the labeler, ``rlhf.labelers.SegmentStatistics.from_mdp``, builds
-  dense ``(S, A, S, K)`` arrays — ≈ 19 GB — so this unit runs out of memory before the learner starts.)
+* ``board100``: a 100×100 random board (10,000 states; ``--board`` sets the side), 1000 noiseless regret
+  labels, 6-feature SF regret fit end to end (Π of 20 policies, their successor features, 500 steps),
+  r̂'s max-entropy policy scored; timed from the compiled MDP (the board's generation is printed apart).
+  The labels and statistics are sparse (``rlhf.labelers.TransitionReward``): the dense ``(S, A, S, K)``
+  features would take ≈ 19 GB.
 * ``million``: 1M stochastic labels on MDP_100: P_Σr and SF regret (``optimizer="quasi_newton"``), exact
   regret (Adam, 500 steps).
 
@@ -140,11 +142,28 @@ BIG_BOARD = [100]
 
 def board100() -> dict[str, Any]:
     n = BIG_BOARD[0]
+    c = time.process_time()
     mdp = generate_random_board(0, shape=(n, n)).compile()
-    ev = PolicyEvaluator.from_mdp(mdp)
-    ds = make_synthetic_dataset(mdp, 1000, np.random.default_rng(0), label_model="regret", noise="noiseless")
-    learner = RegretLearner(mdp, n_policies=20).learn(ds)
-    return {"scaled_return": ev.scaled_return(learner.policy()), "n_policies": len(learner.policy_set)}
+    generation = time.process_time() - c
+    phases: dict[str, float] = {}
+
+    def phase(name: str, fn: Callable[[], Any]) -> Any:
+        c = time.process_time()
+        out = fn()
+        phases[name] = round(time.process_time() - c, 3)
+        return out
+
+    fit_wall, fit_cpu = time.perf_counter(), time.process_time()
+    ev = phase("evaluator", lambda: PolicyEvaluator.from_mdp(mdp))
+    ds = phase(
+        "labels", lambda: make_synthetic_dataset(mdp, 1000, np.random.default_rng(0), label_model="regret")
+    )
+    learner = phase("policy set + SF", lambda: RegretLearner(mdp, n_policies=20))
+    phase("training", lambda: learner.learn(ds))
+    score = phase("score", lambda: ev.scaled_return(learner.policy()))
+    return {"fit_wall_s": time.perf_counter() - fit_wall, "fit_cpu_s": time.process_time() - fit_cpu,
+            "fit_cpu_by_phase": phases, "board_generation_cpu_s": round(generation, 3),
+            "n_states": mdp.n_states, "scaled_return": score, "n_policies": len(learner.policy_set)}  # fmt: skip
 
 
 def million() -> list[tuple[str, dict[str, Any]]]:
@@ -243,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
             rec = RECORDED[name]
             print(f"{name:8s} recorded reference (not measured here): train {rec['train']} s, "
                   f"process total {rec['total']} s — {rec['note']}")  # fmt: skip
+    print(f"uptime: {os.popen('uptime').read().strip()}")
     return 0
 
 
