@@ -1,8 +1,10 @@
 """Where cells run: this process, a local process pool, or Ray (the backends of :func:`~rlhf.experiments.runner.run_cells`).
 
 * ``"serial"``: in this process, in order (debugging, tiny runs), with one torch thread while it runs;
-* ``"process"``: a local :class:`concurrent.futures.ProcessPoolExecutor` with the ``spawn`` start
-  method (safe with torch and threads), one BLAS/torch thread per worker; workers ignore Ctrl-C (the
+* ``"process"``: local worker processes (one :class:`concurrent.futures.ProcessPoolExecutor` of one
+  process each, ``spawn`` start method: safe with torch and threads), one BLAS/torch thread per worker.
+  Workers are warm: they import the cell function's module when they start and keep their caches;
+  the cells of one MDP go to one worker in a row (:func:`affinity_group`). Workers ignore Ctrl-C (the
   driver stops them) and exit when the driver dies (:func:`exit_with_parent`);
 * ``"ray"``: the same cells as Ray tasks. With ``RAY_ADDRESS`` set (or Ray already initialised) the
   tasks go to that cluster; otherwise a local Ray with ``n_workers`` CPUs is started and shut down.
@@ -19,6 +21,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from pathlib import Path
@@ -32,6 +35,7 @@ __all__ = [
     "Backend",
     "CellFunction",
     "Finish",
+    "affinity_group",
     "call_cell",
     "default_n_workers",
     "exit_with_parent",
@@ -94,10 +98,14 @@ def default_n_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _worker_init(parent_pid: int) -> None:
-    """In each pool worker: leave Ctrl-C to the driver, and exit when the driver dies."""
+def _worker_init(parent_pid: int, fn: CellFunction | None = None) -> None:
+    """In each pool worker: leave Ctrl-C to the driver, and exit when the driver dies. ``fn`` (the cell
+    function, unpickled on the way in) has imported its module by now: the worker is warm before its
+    first cell; one torch thread from the start."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     exit_with_parent(parent_pid)
+    del fn
+    _limit_threads_in_this_process()
 
 
 def exit_with_parent(parent_pid: int, poll_seconds: float = 1.0) -> None:
@@ -152,48 +160,115 @@ def run_serial(
             torch.set_num_threads(saved if saved is not None else default_n_workers())
 
 
+class _AffinityQueue:
+    """Cells grouped by :func:`affinity_group`, handed out so that a worker finishes one group before it
+    starts another (its caches of that group's MDP are then reused by every later cell of it); once no
+    group is left unstarted, a free worker takes cells from the end of the largest group left."""
+
+    def __init__(self, missing: Pending) -> None:
+        self.groups: dict[str, deque[tuple[str, Mapping[str, Any]]]] = {}
+        for key, cell in missing:
+            self.groups.setdefault(affinity_group(cell), deque()).append((key, cell))
+        self.unstarted = deque(self.groups)
+
+    def take(self, group: str | None) -> tuple[str, tuple[str, Mapping[str, Any]]] | None:
+        """``(group, (key, cell))`` for a worker whose last group was ``group``; None when all are out."""
+        if group is not None and self.groups.get(group):
+            return group, self.groups[group].popleft()
+        while self.unstarted:
+            g = self.unstarted.popleft()
+            if self.groups[g]:
+                return g, self.groups[g].popleft()
+        largest = max(self.groups, key=lambda g: len(self.groups[g]), default=None)
+        if largest is None or not self.groups[largest]:
+            return None
+        return largest, self.groups[largest].pop()
+
+
+def affinity_group(cell: Mapping[str, Any]) -> str:
+    """The group of a cell for the process backend's scheduling: its ``"mdp"`` entry (the MDP spec of the
+    experiments' cells), else the empty group."""
+    return canonical_json(cell["mdp"]) if "mdp" in cell else ""
+
+
 def run_process(
     missing: Pending,
     fn: CellFunction,
     finish: Finish,
     n_workers: int | None,
 ) -> None:
+    """Run cells on ``n_workers`` warm worker processes (``spawn``), one pool of one process each.
+
+    A worker imports ``fn``'s module once, when it starts (its initializer unpickles ``fn``, so the first
+    cell does not pay for importing torch), and is fed the cells of one MDP (:func:`affinity_group`)
+    one after the other, so the per-process caches of that MDP (:mod:`rlhf.experiments.domain`, the
+    policy solvers) serve all its later cells. Two cells are kept in flight per worker, so it never
+    waits for the driver between cells. Results do not depend on the schedule (cells are seeded by
+    themselves).
+    """
     import multiprocessing as mp
 
     workers = min(n_workers or default_n_workers(), len(missing))
     others = {p.pid for p in mp.active_children()}
+    queue = _AffinityQueue(missing)
+    cells = dict(missing)
     with _single_threaded_children():
-        pool = ProcessPoolExecutor(
-            max_workers=workers,
-            mp_context=mp.get_context("spawn"),
-            initializer=_worker_init,
-            initargs=(os.getpid(),),
-        )
-        # Start every worker now, while the one-thread environment is in place.
-        futures: dict[Future[tuple[dict[str, Any], float, float]], str] = {}
-        cells = dict(missing)
+        pools = [
+            ProcessPoolExecutor(
+                max_workers=1,
+                mp_context=mp.get_context("spawn"),
+                initializer=_worker_init,
+                initargs=(os.getpid(), fn),
+            )
+            for _ in range(workers)
+        ]
+        futures: dict[Future[tuple[dict[str, Any], float, float]], tuple[str, int]] = {}
+        groups: list[str | None] = [None] * workers
+
+        def feed(i: int) -> None:
+            nxt = queue.take(groups[i])
+            if nxt is not None:
+                groups[i], (key, cell) = nxt
+                futures[pools[i].submit(call_cell, fn, cell)] = (key, i)
+
         try:
-            for key, cell in missing:
-                futures[pool.submit(call_cell, fn, cell)] = key
-            pending = set(futures)
-            while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in sorted(done, key=lambda f: futures[f]):
-                    key = futures[fut]
-                    try:
-                        result, seconds, cpu = fut.result()
-                    except Exception as e:
-                        raise _annotate(e, key, cells[key]) from None
-                    finish(key, result, seconds, cpu)
+            for i in range(workers):
+                feed(i)
+                feed(i)
+            while futures:
+                done, _ = wait(list(futures), return_when=FIRST_COMPLETED)
+                for fut in sorted(done, key=lambda f: futures[f][0]):
+                    key, i = futures.pop(fut)
+                    _finish_one(fut, key, cells[key], finish)
+                    feed(i)
         except BaseException as e:
-            if isinstance(e, KeyboardInterrupt):  # stop now; running cells are lost, finished ones kept
-                # The workers ignore SIGINT (their initializer): stop the pool's processes, no others.
-                for proc in mp.active_children():
-                    if proc.pid not in others:
-                        proc.terminate()
-            pool.shutdown(wait=True, cancel_futures=True)
+            _stop(pools, others, interrupted=isinstance(e, KeyboardInterrupt))
             raise
-        pool.shutdown(wait=True)
+        for pool in pools:
+            pool.shutdown(wait=True)
+
+
+def _finish_one(
+    fut: Future[tuple[dict[str, Any], float, float]], key: str, cell: Mapping[str, Any], finish: Finish
+) -> None:
+    try:
+        result, seconds, cpu = fut.result()
+    except Exception as e:
+        raise _annotate(e, key, cell) from None
+    finish(key, result, seconds, cpu)
+
+
+def _stop(pools: list[ProcessPoolExecutor], others: set[int | None], interrupted: bool) -> None:
+    """Cancel what has not started; on Ctrl-C also stop the running cells (finished ones are kept)."""
+    import multiprocessing as mp
+
+    if interrupted:
+        # The workers ignore SIGINT (their initializer): stop the pools' processes, no others.
+        for proc in mp.active_children():
+            if proc.pid not in others:
+                proc.terminate()
+    for pool in pools:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def run_ray(
