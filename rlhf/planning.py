@@ -265,9 +265,9 @@ def warm_policy_iterations(
         q[active] = qa
         best = np.ascontiguousarray(np.moveaxis(qa, 2, 0)).argmax(axis=0)  # (b, S), first index on ties
         now = acts[active]
-        gain = (
-            np.take_along_axis(qa, best[:, :, None], axis=2) - np.take_along_axis(qa, now[:, :, None], axis=2)
-        )[:, :, 0]
+        rows = qa.reshape(-1, qa.shape[2])
+        flat = np.arange(rows.shape[0])
+        gain = (rows[flat, best.reshape(-1)] - rows[flat, now.reshape(-1)]).reshape(now.shape)
         residual[active] = gain.max(axis=1)
         scale = np.maximum(1.0, np.abs(qa).max(axis=(1, 2)))
         improve = gain > 1e-12 * scale[:, None]

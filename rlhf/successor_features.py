@@ -62,7 +62,11 @@ REFERENCE_WEIGHT_VALUES: tuple[float, ...] = (50.0, -50.0, 1.0, -1.0, -2.0, 0.0,
 POLICY_SET_FORMAT_VERSION = 2
 
 _PLAN_BATCH = 32
-"""Random rewards planned together by :func:`generate_policy_set` (one batched policy iteration)."""
+"""Most random rewards planned together by :func:`generate_policy_set` (one batched policy iteration)."""
+_PLAN_ENTRIES = 1 << 13
+"""... and at most about this many (policy, state) entries per batch: batching pays for the per-call
+overhead of small MDPs; on large ones the arrays are big already, and a batch only adds draws planned
+ahead for nothing (at most the policies still missing are drawn ahead)."""
 
 
 def check_proper(p: Transition, pi: NDArray[np.float64], term: NDArray[np.bool_]) -> None:
@@ -274,6 +278,7 @@ class PolicySet:
 
 
 def _draw_distinct(
+    s_count: int,
     plan: Callable[[list[NDArray[np.float64]]], list[NDArray[np.float64]]],
     seen: set[bytes],
     rng: np.random.Generator,
@@ -292,7 +297,7 @@ def _draw_distinct(
     duplicates = drawn = 0
     ahead = copy.deepcopy(rng)
     while len(kept) < n_policies and duplicates < max_duplicates:
-        batch = min(_PLAN_BATCH, (n_policies - len(kept)) + (max_duplicates - duplicates))
+        batch = min(max(1, _PLAN_ENTRIES // s_count), _PLAN_BATCH, n_policies - len(kept))
         ws = [ahead.choice(values, size=k) for _ in range(batch)]
         for w, pi in zip(ws, plan(ws)):
             drawn += 1
@@ -376,7 +381,7 @@ def generate_policy_set(
         if tw.shape != (k,):
             raise ValueError(f"true_weights: expected shape ({k},), got {tw.shape}")
         seen.add(plan([tw])[0].tobytes())
-    kept, kept_w = _draw_distinct(plan, seen, rng, values, k, n_policies, max_duplicates)
+    kept, kept_w = _draw_distinct(s_count, plan, seen, rng, values, k, n_policies, max_duplicates)
     if not kept:
         raise ValueError("generate_policy_set: every drawn policy was a duplicate or the true optimal policy")
     return PolicySet(np.stack(kept), np.stack(kept_w), gamma)
