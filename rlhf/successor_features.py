@@ -44,6 +44,7 @@ from rlhf.planning import (
     GREEDY_TIE_TOL,
     NonTerminatingPolicyError,
     max_entropy_optimal_policy,
+    warm_policy_iteration,
     warm_policy_iterations,
 )
 from rlhf.policy_solver import PolicySolver, policy_solver
@@ -370,7 +371,10 @@ def generate_policy_set(
 
     def plan(ws: list[NDArray[np.float64]]) -> list[NDArray[np.float64]]:
         r = np.stack([phi @ w for w in ws])  # each table as phi @ w alone (the same bits)
-        results = warm_policy_iterations(solver, r, np.argmax(r, axis=2), 1000)
+        if len(ws) == 1:  # a large MDP: the one-table loop (no batch bookkeeping)
+            results = [warm_policy_iteration(p, r[0], term, gamma, np.argmax(r[0], axis=1), 1000, solver)]
+        else:
+            results = warm_policy_iterations(solver, r, np.argmax(r, axis=2), 1000)
         if not all(res.converged for res in results):
             raise ValueError("generate_policy_set: policy iteration found no fixed point within 1000 rounds")
         return [max_entropy_optimal_policy(res.q_values, tie_tol) for res in results]
