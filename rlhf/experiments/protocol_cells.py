@@ -123,7 +123,10 @@ def protocol_advantage_table(
     )
     t1 = time.perf_counter()
     table, fit = learn_advantage(
-        arrays, dataset, protocol.learner, seed=_seed("learner", name, size, labels, seed)
+        arrays,
+        dataset,
+        protocol.learner if learner is None else learner,
+        seed=_seed("learner", name, size, labels, seed),
     )
     term = np.asarray(arrays.terminal_mask, dtype=bool)
     absorbing = dataset.first.has_absorbing(term) | dataset.second.has_absorbing(term)

@@ -270,3 +270,20 @@ def test_protocol_cells_run_on_a_grid(mdps):
     s1 = run_protocol_shaping_cell(m, ev, cell)
     assert len(s1["timesteps"]) == 81 and s1["x_unit"] == "episodes"
     assert s1 == {**run_protocol_shaping_cell(m, ev, cell), "q_seconds": s1["q_seconds"]}
+
+
+def test_protocol_cell_uses_the_cells_learner_settings(mdps):
+    """A cell's own learner (e.g. --n-steps under --protocol authors) is the one fitted, not the
+    protocol's default (the cell key carries it, so the result must follow it)."""
+    from dataclasses import asdict
+
+    from rlhf.experiments.protocol_cells import protocol_advantage_table
+
+    m = mdps.grid_mdp()
+    kw = dict(name="grid", size=300, labels="noiseless", include_absorbing=True, seed=0, gamma=0.999)
+    default, _ = protocol_advantage_table(m, AUTHORS, **kw)
+    same, _ = protocol_advantage_table(m, AUTHORS, **kw, learner=AUTHORS.learner)
+    short = replace(AUTHORS.learner, n_steps=3)
+    few, _ = protocol_advantage_table(m, AUTHORS, **kw, learner=LearnerSettings(**asdict(short)))
+    np.testing.assert_array_equal(default, same)
+    assert np.abs(few - default).max() > 0.1
