@@ -60,11 +60,13 @@ class DatasetFlags:
     """Adam step size of the Â* learner (default: AdvantageLearner's for a table, currently 0.05)."""
     device: str = "auto"
     """Torch device of the learner: auto (CUDA if available), cpu or cuda."""
-    protocol: Literal["project", "authors"] = "project"
+    protocol: Literal["project", "authors", "authors-released"] = "project"
     """project: ours; authors: the authors' (rlhf.experiments.protocols.AUTHORS: the without arm drops
     and resamples every pair with a terminal s_t or s_{t+1}, Adam lr 2 × 1000 steps, last iterate,
     seeded U(±1/√(S·A)) init, labels rounded to 2 dp, exact-tie greedy policies, near-optimal ≥ 0.9;
-    --learning-rate is then unused, --n-steps still applies)."""
+    --learning-rate is then unused, --n-steps still applies); authors-released: the authors' plus the
+    released code's zeroed terminal-entering features and labels from V′ without the terminal reward
+    (reproduces Fig. 8 and the Â*-as-reward null result only)."""
 
 
 @dataclass

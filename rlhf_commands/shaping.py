@@ -97,11 +97,12 @@ class _ShapingFlags:
     """Adam step size of the Â* learner (default: AdvantageLearner's)."""
     device: str = "auto"
     """Torch device of the Â* learner."""
-    protocol: Literal["project", "authors"] = "project"
+    protocol: Literal["project", "authors", "authors-released"] = "project"
     """project: ours (QLearning with random tie-breaking, a budget of env steps, Â* from --size pairs);
     authors: the authors' (rlhf.experiments.protocols.AUTHORS: first-index argmax, 1601 episodes
     scored after 0, 20, …, 1600, exact-tie evaluation, their Â* learner, Â* from 100000 pairs unless
-    --size; the Q-learning flags above are then unused)."""
+    --size; the Q-learning flags above are then unused); authors-released: the authors' plus the
+    released code's zeroed terminal-entering features and V′ labels (not a reproduction of Fig. 10)."""
 
 
 @dataclass

@@ -9,14 +9,14 @@ from rlhf.experiments.protocol_cells import with_protocol
 from rlhf.experiments.runner import cell_key
 
 
-def _run(tmp_path, command):
+def _run(tmp_path, command, protocol="authors"):
     out = tmp_path / command
     code = train.main(
         [
             command,
             "--quick",
             "--protocol",
-            "authors",
+            protocol,
             "--backend",
             "serial",
             "--no-progress",
@@ -62,3 +62,13 @@ def test_project_protocol_keeps_cell_keys():
     assert cell_key(with_protocol(cell, "project")) == cell_key(cell)
     authors = with_protocol(cell, "authors")
     assert authors["protocol"] == "authors" and authors["learner"]["learning_rate"] == 2.0
+
+
+def test_absorbing_authors_released_runs_and_records_its_learner(tmp_path):
+    results, config = _run(tmp_path, "absorbing", "authors-released")
+    assert config["resolved"]["protocol"] == "authors-released"
+    (group,) = results["groups"]
+    assert group["without_absorbing"]["fraction_pairs_with_absorbing"] == 0.0
+    rec = json.loads(sorted((tmp_path / "absorbing" / "cells").glob("*.json"))[0].read_text())
+    assert rec["cell"]["protocol"] == "authors-released"
+    assert rec["cell"]["learner"]["train_terminal_entering"] is False

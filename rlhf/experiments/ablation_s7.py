@@ -170,7 +170,7 @@ def fig9_cells(
             "seed": int(seed),
             "gamma": float(gamma),
             "without_rule": p.without_rule if not include else None,
-            "learner": asdict(learner),
+            "learner": learner.as_cell(),
             "round_decimals": p.labels.round_decimals,
             "eval_tie_tol": float(p.eval_tie_tol),
         }
@@ -262,7 +262,7 @@ def fig10_cells(
                         {
                             "size": _scale(p.fig10_pairs, pairs_scale),
                             "labels": "noiseless",
-                            "learner": asdict(learner),
+                            "learner": learner.as_cell(),
                             "round_decimals": p.labels.round_decimals,
                         }
                         if learned

@@ -74,7 +74,7 @@ def with_protocol(
     if name == "project":
         return dict(cell)
     p = protocol_by_name(name)
-    learner = asdict(p.learner if n_steps is None else replace(p.learner, n_steps=int(n_steps)))
+    learner = (p.learner if n_steps is None else replace(p.learner, n_steps=int(n_steps))).as_cell()
     out = {**cell, "protocol": name}
     if "learner" in cell:
         out["learner"] = learner

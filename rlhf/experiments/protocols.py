@@ -25,8 +25,8 @@ delivery domain.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
-from typing import Literal
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -34,11 +34,13 @@ from numpy.typing import NDArray
 
 from rlhf.datasets import PreferenceDataset
 from rlhf.labelers import RegretLabeler, SegmentStatistics, boltzmann_probability, noiseless_labels
+from rlhf.planning import max_entropy_optimal_policy, policy_evaluation
 from rlhf.segments import DEFAULT_SEGMENT_LENGTH, Segments, sample_pairs
 from rlhf.types import MDPArrays, TabularMDP, as_tabular_mdp
 
 __all__ = [
     "AUTHORS",
+    "AUTHORS_RELEASED",
     "PROJECT",
     "PROTOCOLS",
     "LabelSettings",
@@ -52,7 +54,9 @@ __all__ = [
     "make_protocol_dataset",
     "near_optimal",
     "protocol_by_name",
+    "released_values",
     "touches_terminal",
+    "without_terminal_entering",
 ]
 
 WithoutRule = Literal["from_absorbing", "touches_terminal"]
@@ -74,6 +78,10 @@ class LearnerSettings:
     init_seed: int | None = None
     """Seed of the uniform initialisation (the authors' ``torch.manual_seed(0)`` in every fit);
     ``None`` uses the cell's seed."""
+    train_terminal_entering: bool = True
+    """False: a transition *into* a terminal state contributes nothing to a segment's score (the
+    released code's zeroed terminal-entering features), so a table entry reached only by such
+    transitions keeps its initial value."""
 
     def __post_init__(self) -> None:
         if not (self.learning_rate > 0 and np.isfinite(self.learning_rate)):
@@ -83,6 +91,14 @@ class LearnerSettings:
         if self.init not in ("zeros", "uniform_fan_in"):
             raise ValueError(f"LearnerSettings: init must be 'zeros' or 'uniform_fan_in', got {self.init!r}")
 
+    def as_cell(self) -> dict[str, Any]:
+        """The JSON-able settings a cell carries; ``train_terminal_entering`` only when False, so cells
+        made before the field existed keep their keys."""
+        out = asdict(self)
+        if self.train_terminal_entering:
+            del out["train_terminal_entering"]
+        return out
+
 
 @dataclass(frozen=True)
 class LabelSettings:
@@ -91,6 +107,15 @@ class LabelSettings:
     round_decimals: int | None
     """Noiseless labels: round each segment's score (Σ_t A*) to this many decimals and compare
     exactly (the authors': 2); ``None``: compare at :data:`rlhf.labelers.DEFAULT_TIE_TOL` (ours)."""
+    values: Literal["exact", "released"] = "exact"
+    """``"exact"``: a segment's score is ``Σ_t A*(s_t, a_t)`` (minus its regret, Eq. 5);
+    ``"released"``: ``Σ_t r_t + V′(s_L) − V′(s_0)`` with ``V′`` the value of the maximum-entropy
+    optimal policy under the reward with every terminal-entering transition's reward set to 0 (the
+    released code's successor-feature values, REFERENCE A4; :func:`released_values`)."""
+
+    def __post_init__(self) -> None:
+        if self.values not in ("exact", "released"):
+            raise ValueError(f"LabelSettings: values must be 'exact' or 'released', got {self.values!r}")
 
 
 @dataclass(frozen=True)
@@ -202,7 +227,20 @@ AUTHORS = Protocol(
     ),
 )
 
-PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (PROJECT, AUTHORS)}
+AUTHORS_RELEASED = replace(
+    AUTHORS,
+    name="authors-released",
+    learner=replace(AUTHORS_LEARNER, train_terminal_entering=False),
+    labels=LabelSettings(round_decimals=2, values="released"),
+    notes=(
+        "the released code's artefacts on top of the authors' protocol: zeroed terminal-entering "
+        "features and V′ labels without the terminal reward; pairs are still drawn uniformly (not "
+        "from an enumerated set of unique pairs)",
+    ),
+)
+"""The authors' protocol with the released code's two artefacts (REFERENCE pitfalls 2–3)."""
+
+PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (PROJECT, AUTHORS, AUTHORS_RELEASED)}
 
 
 def protocol_by_name(name: str) -> Protocol:
@@ -277,7 +315,19 @@ def authors_without_pairs(
 # --------------------------------------------------------------------------- datasets
 
 
+def released_values(arrays: MDPArrays, stats: SegmentStatistics) -> NDArray[np.float64]:
+    """``(S,)``: ``V′`` — the value of the maximum-entropy optimal policy of ``stats`` under the reward
+    with the reward of every transition *into* a terminal state set to 0 (what the released code's
+    successor features compute, REFERENCE A4)."""
+    term = np.asarray(arrays.terminal_mask, dtype=bool)
+    p = np.asarray(arrays.transition_matrix, dtype=np.float64)
+    reward = np.where(term[None, None, :], 0.0, np.asarray(stats.reward))
+    policy = max_entropy_optimal_policy(np.asarray(stats.advantages))
+    return policy_evaluation(arrays.transition, (p * reward).sum(axis=2), policy, term, stats.gamma)
+
+
 def _labels(
+    arrays: MDPArrays,
     stats: SegmentStatistics,
     first: Segments,
     second: Segments,
@@ -285,8 +335,12 @@ def _labels(
     settings: LabelSettings,
     rng: np.random.Generator,
 ) -> NDArray[np.float64]:
-    a, b = stats.regret(first), stats.regret(second)
-    score_a, score_b = -a, -b
+    if settings.values == "released":
+        v = released_values(arrays, stats)
+        score_a = stats.partial_return(first) + v[first.end_states] - v[first.start_states]
+        score_b = stats.partial_return(second) + v[second.end_states] - v[second.start_states]
+    else:
+        score_a, score_b = -stats.regret(first), -stats.regret(second)
     if noise == "stochastic":
         p = boltzmann_probability(score_a - score_b)
         return (rng.random(p.shape[0]) < p).astype(np.float64)
@@ -337,7 +391,7 @@ def make_protocol_dataset(
             start_dist=arrays.initial_state_dist,
             length=length,
         )
-    labels = _labels(stats, first, second, noise, protocol.labels, rng)
+    labels = _labels(arrays, stats, first, second, noise, protocol.labels, rng)
     metadata = {
         "source": "synthetic",
         "label_model": "regret",
@@ -347,6 +401,7 @@ def make_protocol_dataset(
         "include_absorbing": bool(include_absorbing),
         "without_rule": protocol.without_rule,
         "round_decimals": protocol.labels.round_decimals,
+        "label_values": protocol.labels.values,
     }
     return PreferenceDataset(first, second, labels, metadata)
 
@@ -366,6 +421,22 @@ def authors_initial_table(n_states: int, n_actions: int, seed: int) -> NDArray[n
     bound = 1.0 / float(np.sqrt(n_states * n_actions))
     t = torch.empty(n_states * n_actions, dtype=torch.float32).uniform_(-bound, bound, generator=gen)
     return t.numpy().astype(np.float64).reshape(n_states, n_actions)
+
+
+def without_terminal_entering(segments: Segments, terminal_mask: NDArray[np.bool_]) -> Segments:
+    """The segments as the Â* table scores them when terminal-entering transitions carry no feature:
+    each transition ``(s_t, a_t) → s_{t+1}`` with ``s_{t+1}`` terminal (and ``s_t`` not) gets
+    ``s_t := s_{t+1}``, so it reads as a transition from the absorbing state (score 0).
+
+    Only the score of that transition changes (a tabular score reads ``(s_t, a_t)`` and whether
+    ``s_t`` is terminal); the result is scoring input, not a trajectory of the MDP.
+    """
+    term = np.asarray(terminal_mask, dtype=bool)
+    states = np.array(segments.states)
+    s, s2 = states[:, :-1], states[:, 1:]
+    entering = ~term[s] & term[s2]
+    states[:, :-1] = np.where(entering, s2, s)
+    return Segments(states, segments.actions)
 
 
 def learn_advantage(
@@ -400,6 +471,14 @@ def learn_advantage(
         init_params=init,
         device=device,
     )
+    if not settings.train_terminal_entering:
+        term = np.asarray(arrays.terminal_mask, dtype=bool)
+        dataset = PreferenceDataset(
+            without_terminal_entering(dataset.first, term),
+            without_terminal_entering(dataset.second, term),
+            dataset.labels,
+            dataset.metadata,
+        )
     learner.learn(dataset)
     final = float(learner.loss(dataset))
     best = learner.best_loss_
