@@ -18,7 +18,12 @@ from rlhf.planning import DEFAULT_GAMMA, GREEDY_TIE_TOL, greedy_policy, optimal_
 from rlhf.policies import GreedyAdvantagePolicy, TabularPolicy
 from rlhf.types import MDPArrays, TabularMDP
 
-__all__ = ["AdvantageLearner", "SegmentTableVJP"]
+__all__ = ["SEGMENT_REPEATS", "AdvantageLearner", "SegmentTableVJP"]
+
+SEGMENT_REPEATS = 4
+"""The segment step is used when the pairs have at least this many pairs per distinct segment
+(``N ≥ 4 U``); measured break-even ≈ 2.5 (benchmarks/advantage_step.py: 1.6× less CPU at
+100 000 pairs on a 90-state board, U = 4241; equal at 10 000; slower at 3000, U ≈ N)."""
 
 
 class SegmentTableVJP:
@@ -127,14 +132,14 @@ class AdvantageLearner(PreferenceLearner[TabularScore]):
         self, pairs: PairBatch, params: list[torch.nn.Parameter]
     ) -> tuple[AnalyticStep | AutogradStep, torch.optim.lr_scheduler.LambdaLR | None]:
         """Adam on hand-derived gradients through the distinct segments (:class:`SegmentTableVJP`)
-        for the built-in table when segments repeat (fewer distinct segments than pairs); otherwise
-        the generic step. Both give the same updates up to float rounding."""
+        for the built-in table when segments repeat (``N ≥ SEGMENT_REPEATS · U``); otherwise the
+        generic step. Both give the same updates up to float rounding."""
         score = self.model.score
         if not (self.optimizer_name == "adam" and self.gradient == "auto" and type(score) is TabularScore):
             return super()._make_step(pairs, params)
         vjp = SegmentTableVJP(score, pairs)
-        if vjp.index.n_segments >= len(pairs):
-            return super()._make_step(pairs, params)  # segments rarely repeat: no gain
+        if SEGMENT_REPEATS * vjp.index.n_segments > len(pairs):
+            return super()._make_step(pairs, params)  # segments repeat too little to gain
         step = AnalyticStep(
             cast("PreferenceModel[ScoreModel]", self.model),
             pairs,

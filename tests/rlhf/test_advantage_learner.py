@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from rlhf.labelers import make_synthetic_dataset
 from rlhf.learners import AdvantageLearner, PartialReturnLearner
-from rlhf.learners.advantage import SegmentTableVJP
+from rlhf.learners.advantage import SEGMENT_REPEATS, SegmentTableVJP
 from rlhf.models import PairBatch, TabularScore, signed_pair_index
 from rlhf.models.tabular import segment_index
 from rlhf.segments import Segments
@@ -112,16 +112,17 @@ def _trajectory(learner, dataset):
     [(0.0, 3000, 2.0, False, True), (0.0, 2000, 0.05, True, True), (0.2, 3000, 2.0, False, False)],
 )
 def test_segment_step_follows_the_generic_step(mdps, slip, n, lr, exclude, select_best):
-    """AdvantageLearner (segment step; many repeated segments on a small grid) vs the same table fitted
+    """AdvantageLearner (segment step: many repeated segments on a small grid) vs the same table fitted
     by PartialReturnLearner(features="tabular") (the generic tabular step): same loss at every step to
     1e-10 relative, same final table to 1e-9, same greedy policy."""
-    mdp = mdps.grid_mdp(slip=slip)
+    mdp = mdps.grid_mdp(("..c.", ".X.G"), slip=slip)
     ds, pairs = _pairs(mdp, n, 4, exclude_absorbing=exclude)
     a = as_tabular_mdp(mdp)
     init = np.random.default_rng(2).uniform(-0.2, 0.2, (a.n_states, a.n_actions))
     kw = dict(learning_rate=lr, n_steps=300, init_params=init, select_best=select_best, seed=0, device="cpu")
     fast = AdvantageLearner(mdp, **kw)
-    assert segment_index(pairs, a.n_actions, fast.model.score.mask.reshape(-1)).n_segments < n
+    n_segments = segment_index(pairs, a.n_actions, fast.model.score.mask.reshape(-1)).n_segments
+    assert SEGMENT_REPEATS * n_segments <= n  # the segment step is the one used
     generic = PartialReturnLearner(mdp, features="tabular", **kw)
     lf, lg = _trajectory(fast, ds), _trajectory(generic, ds)
     assert lf.shape == lg.shape == (300,)
@@ -141,7 +142,9 @@ def test_few_repeats_use_the_generic_step(mdps):
     ds, pairs = _pairs(mdp, 20, 0)
     a = as_tabular_mdp(mdp)
     fast = AdvantageLearner(mdp, n_steps=50, seed=0, device="cpu")
-    assert segment_index(pairs, a.n_actions, fast.model.score.mask.reshape(-1)).n_segments >= 20
+    assert (
+        SEGMENT_REPEATS * segment_index(pairs, a.n_actions, fast.model.score.mask.reshape(-1)).n_segments > 20
+    )
     generic = PartialReturnLearner(
         mdp, features="tabular", learning_rate=fast.learning_rate, n_steps=50, seed=0, device="cpu"
     )
