@@ -57,7 +57,7 @@ class DatasetFlags:
     n_steps: int | None = None
     """Optimisation steps of the Â* learner (default: AdvantageLearner's, 1000 full-batch Adam steps)."""
     learning_rate: float | None = None
-    """Adam step size of the Â* learner (default: AdvantageLearner's for a table, currently 0.05)."""
+    """Adam step size of the Â* learner (default: AdvantageLearner's for a table, currently 2.0; 0.05 before the validation of docs/reproduction_advantage.md)."""
     device: str = "auto"
     """Torch device of the learner: auto (CUDA if available), cpu or cuda."""
     protocol: Literal["project", "authors", "authors-released"] = "project"
