@@ -74,7 +74,7 @@ def with_protocol(
     if name == "project":
         return dict(cell)
     p = protocol_by_name(name)
-    learner = asdict(p.learner if n_steps is None else replace(p.learner, n_steps=int(n_steps)))
+    learner = (p.learner if n_steps is None else replace(p.learner, n_steps=int(n_steps))).as_cell()
     out = {**cell, "protocol": name}
     if "learner" in cell:
         out["learner"] = learner
@@ -123,7 +123,10 @@ def protocol_advantage_table(
     )
     t1 = time.perf_counter()
     table, fit = learn_advantage(
-        arrays, dataset, protocol.learner, seed=_seed("learner", name, size, labels, seed)
+        arrays,
+        dataset,
+        protocol.learner if learner is None else learner,
+        seed=_seed("learner", name, size, labels, seed),
     )
     term = np.asarray(arrays.terminal_mask, dtype=bool)
     absorbing = dataset.first.has_absorbing(term) | dataset.second.has_absorbing(term)
