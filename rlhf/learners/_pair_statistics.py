@@ -51,7 +51,7 @@ from rlhf.types import MDPArrays
 
 __all__ = [
     "FEATURE_CHUNK",
-    "MATRIX_ENTRIES",
+    "GATHER_REPEATS",
     "FeaturePairs",
     "GroupedLabels",
     "PairLabels",
@@ -69,9 +69,13 @@ __all__ = [
 FEATURE_CHUNK = 1 << 16
 """Pairs per chunk when the realised feature differences are summed (bounds the temporary arrays)."""
 
-MATRIX_ENTRIES = 1 << 21
-"""Up to this many (distinct pair, transition) entries :attr:`TablePairs.uses_matrix` (default of
-:func:`table_pairs`)."""
+GATHER_REPEATS = 4
+"""A :class:`TablePairs` gathers segment scores instead of multiplying by the sparse signed counts ``X``
+when its distinct pairs number at least this many per distinct segment (``R ≥ 4 U``; default of
+:func:`table_pairs`). Measured with the Â* learner (1000 Adam steps, lr 2, generated board 0, noiseless
+regret labels, one thread, alternating, 2026-12-23): ``X`` is 1.9× faster at 3,000 pairs (``R ≈ U``),
+the two are equal at 10,000 (``R ≈ 2.4 U``) and the gathers 1.5× faster at 100,000 (``R ≈ 24 U``); the
+gathers' memory is ``O(R)`` where ``X`` holds ``2L`` entries per pair."""
 
 
 class Targets(Protocol):
@@ -349,10 +353,10 @@ def table_pairs(
     n_actions: int,
     terminal_mask: NDArray[np.bool_],
     device: torch.device | str = "cpu",
-    matrix_entries: int = MATRIX_ENTRIES,
+    use_matrix: bool | None = None,
 ) -> TablePairs:
-    """The :class:`TablePairs` of a dataset on a tabular MDP (sparse ``X`` up to ``matrix_entries``
-    (distinct pair, transition) entries, segment gathers above).
+    """The :class:`TablePairs` of a dataset on a tabular MDP (``use_matrix``: multiply by the sparse
+    ``X``, or gather segment scores; ``None``: gathers from :data:`GATHER_REPEATS` pairs per segment).
 
     Raises:
         TypeError, ValueError: as :meth:`rlhf.models.PairBatch.from_dataset` (bad data, indices out of range).
@@ -379,7 +383,7 @@ def table_pairs(
         torch.as_tensor((pairs % u).astype(dtype), device=device),
         GroupedLabels.from_rows(rows, labels, device),
         n_table,
-        pairs.size * 2 * segs.shape[1] <= matrix_entries,
+        pairs.size < GATHER_REPEATS * u if use_matrix is None else use_matrix,
     )
 
 

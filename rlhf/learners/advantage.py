@@ -2,60 +2,20 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
 
 from rlhf.arrays import compact_transition
-from rlhf.learners._training import AnalyticStep, AutogradStep
 from rlhf.learners.base import PreferenceLearner, TrainingDefaults
-from rlhf.models import PairBatch, PreferenceModel, ScoreModel, TabularScore
-from rlhf.models.tabular import SegmentIndex, segment_index
+from rlhf.models import ScoreModel, TabularScore
 from rlhf.planning import DEFAULT_GAMMA, GREEDY_TIE_TOL, greedy_policy, optimal_q_values
 from rlhf.policies import GreedyAdvantagePolicy, TabularPolicy
 from rlhf.types import MDPArrays, TabularMDP
 
-__all__ = ["SEGMENT_REPEATS", "AdvantageLearner", "SegmentTableVJP"]
-
-SEGMENT_REPEATS = 4
-"""The segment step is used when the pairs have at least this many pairs per distinct segment
-(``N ≥ 4 U``); measured break-even ≈ 2.5 (benchmarks/advantage_step.py: 1.6× less CPU at
-100 000 pairs on a 90-state board, U = 4241; equal at 10 000; slower at 3000, U ≈ N)."""
-
-
-class SegmentTableVJP:
-    """The score differences of a :class:`~rlhf.models.TabularScore` and their vector–Jacobian
-    product through the pairs' distinct segments (:class:`~rlhf.models.tabular.SegmentIndex`).
-
-    The same function as the generic hand-derived tabular gradient (``d = X g`` with ``X`` the
-    signed visit counts, ``∂L/∂g = Xᵀ ∂L/∂d``), computed as ``d = u[first] − u[second]`` with the
-    segment scores ``u`` of the ``U`` distinct segments, and ``Xᵀ g_d`` as two scatters into ``U``
-    segment gradients and one small scatter into the table: per step two gathers and two scatters of
-    length ``N`` instead of two sparse products with ``2·L·N`` entries; equal up to float rounding.
-    """
-
-    def __init__(self, model: TabularScore, pairs: PairBatch) -> None:
-        self.model = model
-        self.index: SegmentIndex = segment_index(pairs, model.n_actions, model.mask.reshape(-1))
-
-    def __call__(
-        self, rows: torch.Tensor | None
-    ) -> tuple[torch.Tensor, Callable[[torch.Tensor], torch.Tensor]]:
-        index, mask = self.index, self.model.mask
-        first = index.first if rows is None else index.first[rows]
-        second = index.second if rows is None else index.second[rows]
-        u = index.segment_scores(self.model.flat_score_table())
-        d = torch.index_select(u, 0, first) - torch.index_select(u, 0, second)
-        n_segments = index.n_segments
-
-        def vjp(g_d: torch.Tensor) -> torch.Tensor:
-            g_u = torch.bincount(first, g_d, n_segments) - torch.bincount(second, g_d, n_segments)
-            return index.scatter_segments(g_u).reshape(mask.shape) * mask
-
-        return d, vjp
+__all__ = ["AdvantageLearner"]
 
 
 class AdvantageLearner(PreferenceLearner[TabularScore]):
@@ -127,31 +87,6 @@ class AdvantageLearner(PreferenceLearner[TabularScore]):
         p = compact_transition(a.transition, a.n_states, a.n_actions)
         q = optimal_q_values(p, self.advantage_table, a.terminal_mask, gamma)
         return TabularPolicy(greedy_policy(q, tie_tol))
-
-    def _make_step(
-        self, pairs: PairBatch, params: list[torch.nn.Parameter]
-    ) -> tuple[AnalyticStep | AutogradStep, torch.optim.lr_scheduler.LambdaLR | None]:
-        """Adam on hand-derived gradients through the distinct segments (:class:`SegmentTableVJP`)
-        for the built-in table when segments repeat (``N ≥ SEGMENT_REPEATS · U``); otherwise the
-        generic step. Both give the same updates up to float rounding."""
-        score = self.model.score
-        if not (self.optimizer_name == "adam" and self.gradient == "auto" and type(score) is TabularScore):
-            return super()._make_step(pairs, params)
-        vjp = SegmentTableVJP(score, pairs)
-        if SEGMENT_REPEATS * vjp.index.n_segments > len(pairs):
-            return super()._make_step(pairs, params)  # segments repeat too little to gain
-        step = AnalyticStep(
-            cast("PreferenceModel[ScoreModel]", self.model),
-            pairs,
-            vjp,
-            params,
-            learning_rate=self.learning_rate,
-            warmup_steps=self.warmup_steps,
-            weight_decay=self.weight_decay,
-            fit_score=self.fit_reward,
-            fit_beta=self.fit_beta,
-        )
-        return step, None
 
     def _config(self) -> dict[str, Any]:
         return {**super()._config(), "init_std": self.init_std}

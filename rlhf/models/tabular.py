@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
-import warnings
-from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
@@ -15,7 +12,7 @@ from torch import nn
 from rlhf.models.base import TransitionScore
 from rlhf.models.batch import PairBatch, SegmentBatch, signed_pair_index
 
-__all__ = ["LinearScore", "SegmentIndex", "TabularScore", "segment_index"]
+__all__ = ["LinearScore", "TabularScore"]
 
 
 def _initial(init: ArrayLike | torch.Tensor | None, shape: tuple[int, ...], name: str) -> torch.Tensor:
@@ -79,91 +76,6 @@ class TabularScore(TransitionScore):
     def score_difference(self, pairs: PairBatch) -> torch.Tensor:
         idx, sign = signed_pair_index(pairs, self.n_actions)
         return (self.flat_score_table()[idx] * sign).sum(dim=1)
-
-
-@dataclass(frozen=True, eq=False)
-class SegmentIndex:
-    """The pairs of a :class:`PairBatch` as indices into their distinct segments (for a flat table).
-
-    A segment's tabular score ``Σ_t g[s_t·A + a_t]`` depends only on the multiset of its trainable
-    ``(s, a)`` entries (transitions from absorbing states contribute 0), so the ``N`` pairs are
-    stored as ``first[i]``, ``second[i]`` into ``U`` distinct multisets ``entries (U, L)`` (padded
-    with the sentinel ``S·A``, which reads a 0). Then ``d = u[first] − u[second]`` with
-    ``u = Σ_t ĝ[entries[:, t]]`` and ``ĝ = [g, 0]``; ``U ≤ 2N`` and, on small MDPs, ``U ≪ N``.
-    """
-
-    entries: torch.Tensor
-    """``(U, L)`` int64 flat ``s·A + a`` indices of each distinct segment's trainable entries,
-    sorted, padded with ``n_entries``."""
-    first: torch.Tensor
-    """``(N,)`` int64: the distinct segment of each pair's first segment."""
-    second: torch.Tensor
-    """``(N,)`` int64: the distinct segment of each pair's second segment."""
-    n_entries: int
-    """``S·A`` (the sentinel index)."""
-    _m: tuple[torch.Tensor, torch.Tensor] | None = field(default=None, init=False, repr=False)
-
-    @property
-    def n_segments(self) -> int:
-        return int(self.entries.shape[0])
-
-    def matrices(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """``M (U, S·A)`` (``u = M g``: each distinct segment's visit counts) and ``Mᵀ``, sparse CSR,
-        built once."""
-        if self._m is None:
-            width = int(self.entries.shape[1])
-            rows = torch.arange(self.n_segments, device=self.entries.device).repeat_interleave(width)
-            cols = self.entries.reshape(-1)
-            keep = cols < self.n_entries
-            values = torch.ones(int(keep.sum()), dtype=torch.float64, device=self.entries.device)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", UserWarning)  # "sparse CSR support is in beta"
-                coo = torch.sparse_coo_tensor(
-                    torch.stack([rows[keep], cols[keep]]), values, (self.n_segments, self.n_entries)
-                )
-                object.__setattr__(
-                    self, "_m", (coo.coalesce().to_sparse_csr(), coo.t().coalesce().to_sparse_csr())
-                )
-        assert self._m is not None
-        return self._m
-
-    def segment_scores(self, flat_table: torch.Tensor) -> torch.Tensor:
-        """``(U,)``: ``Σ_t flat_table[entries[:, t]]`` (the sentinel reads 0)."""
-        return torch.mv(self.matrices()[0], flat_table)
-
-    def scatter_segments(self, g_segment: torch.Tensor) -> torch.Tensor:
-        """``(S·A,)``: the transpose of :meth:`segment_scores` applied to ``g_segment (U,)``."""
-        return torch.mv(self.matrices()[1], g_segment)
-
-
-def segment_index(pairs: PairBatch, n_actions: int, trainable: torch.Tensor) -> SegmentIndex:
-    """The :class:`SegmentIndex` of ``pairs`` for a flat table of ``n_actions`` columns whose entries
-    are trainable where ``trainable (S·A,)`` is nonzero (memoised on ``pairs``)."""
-    n_entries = int(trainable.shape[0])
-    idx, _ = signed_pair_index(pairs, n_actions)
-    n, width = int(idx.shape[0]), int(idx.shape[1]) // 2
-
-    def compute() -> torch.Tensor:
-        flat = idx.cpu().numpy()
-        flat = np.where(trainable.cpu().numpy()[flat] != 0, flat, n_entries)
-        segments = np.sort(np.concatenate([flat[:, :width], flat[:, width:]]), axis=1)
-        if (n_entries + 1) ** width < 2**62:
-            key = np.zeros(2 * n, dtype=np.int64)
-            for t in range(width):
-                key = key * (n_entries + 1) + segments[:, t]
-            _, first_at, inverse = np.unique(key, return_index=True, return_inverse=True)
-            distinct = segments[first_at]
-        else:
-            distinct, inverse = np.unique(segments, axis=0, return_inverse=True)
-        inv = torch.as_tensor(np.asarray(inverse, dtype=np.int64).reshape(-1), device=idx.device)
-        return torch.cat([torch.as_tensor(distinct, dtype=torch.int64, device=idx.device).reshape(-1), inv])
-
-    mask_key = hashlib.sha1(np.ascontiguousarray(trainable.cpu().numpy() != 0).tobytes()).hexdigest()[:16]
-    packed = pairs.cached(f"segment_index{n_actions}:{mask_key}", compute)
-    n_distinct = (int(packed.shape[0]) - 2 * n) // width
-    entries = packed[: n_distinct * width].reshape(n_distinct, width)
-    inverse = packed[n_distinct * width :]
-    return SegmentIndex(entries, inverse[:n], inverse[n:], n_entries)
 
 
 def feature_sums(batch: SegmentBatch) -> torch.Tensor:

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from rlhf.datasets import PreferenceDataset
 from rlhf.labelers import make_synthetic_dataset
 from rlhf.learners import ExactRegretLearner, PartialReturnLearner, RegretLearner
-from rlhf.learners._pair_statistics import feature_pairs, table_pairs
+from rlhf.learners._pair_statistics import GATHER_REPEATS, feature_pairs, table_pairs
 from rlhf.models import PairBatch
 from rlhf.segments import Segments, sample_pairs
 from rlhf.successor_features import generate_policy_set
@@ -62,7 +62,7 @@ def test_table_statistics_give_the_logits_loss_gradient_and_accuracy_of_the_pair
     mdp = mdps.random_mdp(seed % 7) if kind == "random" else mdps.chain_mdp(seed % 5, deterministic=False)
     a = as_tabular_mdp(mdp)
     ds = random_dataset(mdp, n, seed, length, repeat)
-    stats = table_pairs(ds, a.n_states, a.n_actions, a.terminal_mask, matrix_entries=10**9 if matrix else 0)
+    stats = table_pairs(ds, a.n_states, a.n_actions, a.terminal_mask, use_matrix=matrix)
     assert stats.uses_matrix == matrix
     rng = np.random.default_rng(seed + 1)
     table = rng.normal(size=(a.n_states, a.n_actions)) * 3
@@ -215,3 +215,14 @@ def test_exact_regret_quasi_newton_reaches_the_optimum_adam_approaches(noisy_mdp
     ).learn(noisy_regret)
     assert polish.final_loss_ >= qn.final_loss_ - 1e-9
     assert qn.loss(noisy_regret) == pytest.approx(qn.final_loss_, rel=1e-12)
+
+
+def test_the_default_gathers_only_where_pairs_repeat_segments(mdps) -> None:
+    """``R ≥ GATHER_REPEATS · U`` distinct pairs per distinct segment: segment gathers; fewer: the matrix."""
+    mdp = mdps.chain_mdp(0, deterministic=True)
+    a = as_tabular_mdp(mdp)
+    for n in (2, 3000):
+        ds = make_synthetic_dataset(mdp, n, np.random.default_rng(0), length=1)
+        stats = table_pairs(ds, a.n_states, a.n_actions, a.terminal_mask)
+        assert stats.uses_matrix == (int(stats.first.shape[0]) < GATHER_REPEATS * stats.n_segments)
+        assert stats.uses_matrix == (n == 2)
