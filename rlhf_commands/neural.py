@@ -62,6 +62,11 @@ class Args:
     """Label noise of the teacher."""
     n_pairs: int = 5000
     """Preference pairs asked (same-start pairs where the env allows it)."""
+    segment_policy: Literal["random", "oracle"] = "random"
+    """Whose rollouts the segments are cut from: uniformly random actions, or the DQN oracle's greedy
+    actions with --segment-epsilon random ones mixed in (random rollouts of CartPole stay near the start)."""
+    segment_epsilon: float = 0.5
+    """With --segment-policy oracle: the probability of a uniformly random action at each step."""
     gamma: float | None = None
     """Discount of the oracle's A*, the regret model and exact evaluation (default 0.999 for delivery
     envs, 0.99 otherwise)."""
@@ -129,6 +134,8 @@ def build_config(args: Args) -> NeuralConfig:
         oracle=args.oracle,
         oracle_dir=None if args.oracle_dir is None else str(args.oracle_dir),
         noise=args.noise,
+        segment_policy=args.segment_policy,
+        segment_epsilon=args.segment_epsilon if args.segment_policy == "oracle" else 0.0,
         gamma=gamma,
         device=args.device,
         **sizes,

@@ -83,6 +83,14 @@ def test_quick_cartpole_run_with_a_partial_return_teacher(tmp_path: Path) -> Non
         (["--env", "NoSuchEnv-v0"], "--env NoSuchEnv-v0:"),
         (["--env", "CartPole-v1", "--env-kwargs", "[1]"], "--env-kwargs: expected a JSON object"),
         (["--env", "CartPole-v1", "--n-pairs", "0"], "--n-pairs: expected >= 1"),
+        (
+            ["--env", "delivery_env/Delivery-v0", "--segment-policy", "oracle"],
+            "--segment-policy oracle: needs a DQN oracle",
+        ),
+        (
+            ["--env", "CartPole-v1", "--segment-policy", "oracle", "--segment-epsilon", "1.5"],
+            "--segment-epsilon: expected 0 <= epsilon <= 1",
+        ),
     ],
 )
 def test_bad_input_is_one_line_exit_2(
@@ -105,3 +113,32 @@ def test_another_commands_folder_is_refused_before_any_work(
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"error: --out {out}: is the run folder of `train.py sweep`") and "\n" not in err
     assert sorted(p.name for p in out.iterdir()) == ["config.json"]
+
+
+def test_a_stopped_run_resumes_from_its_phases(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    argv = ["neural", "--env", "delivery_env/Delivery-v0", "--out", str(out), "--quick", "--seed", "1"]
+    assert main(argv) == 0
+    fresh = (out / "results.json").read_bytes()
+    phases = out / "phases"
+    assert sorted(p.stem for p in phases.glob("*.json")) == sorted(
+        ["seed1_learners", *(f"seed1_{m}" for m in METHODS)]
+    )
+    # A run stopped before its last PPO method and random: those phases are missing.
+    for name in ("seed1_ppo_true_reward", "seed1_random"):
+        (phases / f"{name}.json").unlink()
+    (out / "results.json").unlink()
+    # A stored phase is read back, not recomputed: a changed value shows up in the results.
+    meta = json.loads((phases / "seed1_greedy_advantage.json").read_text())
+    meta["values"]["true_return"] = 12345.0
+    (phases / "seed1_greedy_advantage.json").write_text(json.dumps(meta))
+    capsys.readouterr()
+    assert main(argv) == 0
+    assert "resuming: 4 of 6 phases already done" in capsys.readouterr().out
+    resumed = json.loads((out / "results.json").read_text())
+    assert resumed["methods"]["greedy_advantage"]["true_return"] == 12345.0
+    meta["values"]["true_return"] = json.loads(fresh)["methods"]["greedy_advantage"]["true_return"]
+    (phases / "seed1_greedy_advantage.json").write_text(json.dumps(meta))
+    (phases / "seed1_ppo_regret.json").unlink()  # needs the learners again: refitted, same bytes
+    assert main(argv) == 0
+    assert (out / "results.json").read_bytes() == fresh

@@ -1,7 +1,8 @@
 """The neural comparison of issue 10: greedy Â* vs PPO on r̂ (partial return, regret) vs PPO on the true
 reward vs random, on any Gymnasium env with discrete actions (thesis §7's recommendation, beyond tables).
 
-Per seed: segments from rollouts of a uniformly random policy (:func:`rlhf.rollouts.collect_pairs`),
+Per seed: segments from rollouts (:func:`rlhf.rollouts.collect_pairs`) of a uniformly random policy, or
+(``segment_policy="oracle"``) of the DQN oracle with ``segment_epsilon`` random actions mixed in,
 labels from a synthetic teacher (:mod:`rlhf.teachers`: regret from an advantage oracle, exact where the
 env is a known tabular MDP, else an SB3 DQN trained once on the true reward; or partial return), then
 
@@ -15,10 +16,15 @@ env is a known tabular MDP, else an SB3 DQN trained once on the true reward; or 
 Every method is scored under the **true** reward: mean episode return over ``eval_episodes`` episodes
 (and the scaled return of SPEC §5 where the env gives exact evaluation, by projecting the policy onto its
 tabular states). PPO's learning curves are evaluated under the true reward every ``eval_every`` steps.
+
+Every seed's learners and methods are phases of a :class:`~rlhf.experiments.run_folders.PhaseCache` in
+the run folder (keyed by the settings and the oracle): a stopped run, run again, recomputes only what
+is missing (the learners are refitted, with the same bytes, when a PPO method of their seed is missing).
 """
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,9 +39,17 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
 
 from rlhf.evaluation import PolicyEvaluator
+from rlhf.experiments.neural_report import METHODS, PPO_METHODS, curve_bands, plot_curves, summarize
+from rlhf.experiments.run_folders import PhaseCache, RunInterrupted
 from rlhf.learners.neural import NeuralAdvantageLearner, NeuralRegretLearner, discrete_actions
 from rlhf.models.rollout_batch import ObservationEncoder
-from rlhf.rollouts import TabularObservations, collect_pairs, projected_scaled_return
+from rlhf.rollouts import (
+    PolicyPredictor,
+    RolloutSegments,
+    TabularObservations,
+    collect_pairs,
+    projected_scaled_return,
+)
 from rlhf.teachers import (
     AdvantageOracle,
     DQNAdvantageOracle,
@@ -56,6 +70,7 @@ __all__ = [
     "Oracle",
     "RandomPolicy",
     "check_oracle",
+    "collect_segment_pairs",
     "curve_bands",
     "make_env",
     "make_oracle",
@@ -65,17 +80,11 @@ __all__ = [
     "summarize",
 ]
 
-METHODS: tuple[str, ...] = (
-    "greedy_advantage",
-    "ppo_partial_return",
-    "ppo_regret",
-    "ppo_true_reward",
-    "random",
-)
-PPO_METHODS: tuple[str, ...] = ("ppo_partial_return", "ppo_regret", "ppo_true_reward")
 MODELS_FOLDER = "models"
 """``OUT/models/seed{N}/{advantage,regret}``: the fitted learners (``NeuralLearner.load``)."""
 OracleKind = Literal["auto", "tabular", "dqn", "cached"]
+SegmentPolicy = Literal["random", "oracle"]
+PHASES_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -91,6 +100,12 @@ class NeuralConfig:
     oracle_timesteps: int | None = None
     noise: Literal["noiseless", "stochastic"] = "noiseless"
     n_pairs: int = 5000
+    segment_policy: SegmentPolicy = "random"
+    """Whose rollouts the segments are cut from: ``"random"`` (uniform actions) or ``"oracle"`` (the DQN
+    oracle's greedy actions, each replaced by a uniformly random one with probability
+    ``segment_epsilon``) — on CartPole, random rollouts only cover states near the upright start."""
+    segment_epsilon: float = 0.0
+    """ε of ``segment_policy="oracle"`` (1 is the random policy)."""
     gamma: float = 0.99
     hidden_sizes: tuple[int, ...] = (64, 64)
     fourier_features: int = 0
@@ -121,6 +136,10 @@ class NeuralConfig:
             raise ValueError(f"--oracle: expected auto, tabular, dqn or cached, got {self.oracle!r}")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"--gamma: expected 0 < gamma <= 1, got {self.gamma}")
+        if self.segment_policy not in ("random", "oracle"):
+            raise ValueError(f"--segment-policy: expected random or oracle, got {self.segment_policy!r}")
+        if not 0 <= self.segment_epsilon <= 1:
+            raise ValueError(f"--segment-epsilon: expected 0 <= epsilon <= 1, got {self.segment_epsilon}")
 
     def as_dict(self) -> dict[str, Any]:
         out = {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -188,6 +207,11 @@ def check_oracle(config: NeuralConfig, env: gym.Env[Any, Any], out_dir: Path) ->
         raise ValueError(
             f"--oracle cached: no trained oracle in {_oracle_folder(config, out_dir)} (config.json missing); "
             "train one with --oracle dqn (and --oracle-dir to keep it)"
+        )
+    if config.segment_policy == "oracle" and kind not in ("dqn", "cached"):
+        raise ValueError(
+            f"--segment-policy oracle: needs a DQN oracle (--oracle dqn or cached), here the oracle is "
+            f"{kind!r}; use --segment-policy random"
         )
     return kind
 
@@ -304,23 +328,44 @@ def _ppo(
     return model, curve.points
 
 
-def run_seed(
-    config: NeuralConfig,
-    seed: int,
-    oracle: Oracle,
-    out_dir: Path,
-    progress: Callable[[str], None] = lambda _: None,
-) -> dict[str, Any]:
-    """One seed of the comparison: ``{"methods": {name: {"true_return", "scaled_return"}}, "curves":
-    {ppo method: [(timesteps, true return), ...]}, "learners": {...}}``."""
-    env = make_env(config)
-    exact = (
-        PolicyEvaluator.from_mdp(cast("RewardMDP", env.unwrapped), gamma=config.gamma)
-        if _tabular(env)
-        else None
+def collect_segment_pairs(
+    config: NeuralConfig, env: gym.Env[Any, Any], oracle: Oracle, seed: int
+) -> tuple[RolloutSegments, RolloutSegments]:
+    """The seed's unlabelled pairs: rollouts of the random policy, or of the oracle with ε random actions
+    (``config.segment_policy``), all from ``np.random.default_rng(seed)``.
+
+    Raises:
+        ValueError: ``segment_policy="oracle"`` with an oracle that is not a policy (no ``predict``).
+    """
+    policy: PolicyPredictor | None = None
+    epsilon = 0.0
+    if config.segment_policy == "oracle":
+        if not isinstance(oracle.oracle, PolicyPredictor):
+            raise ValueError(
+                f"--segment-policy oracle: the {oracle.kind} oracle is not a policy (no predict); "
+                "use --segment-policy random"
+            )
+        policy, epsilon = oracle.oracle, config.segment_epsilon
+    meta = {"segment_policy": config.segment_policy, "segment_epsilon": epsilon}
+    return collect_pairs(
+        env, policy, config.n_pairs, np.random.default_rng(seed), epsilon=epsilon, metadata=meta
     )
-    rng = np.random.default_rng(seed)
-    first, second = collect_pairs(env, None, config.n_pairs, rng)
+
+
+def phase_cache(config: NeuralConfig, oracle: Oracle, out_dir: Path) -> PhaseCache:
+    """The run folder's cache of finished learners and methods, keyed by the settings and the oracle."""
+    settings = {**config.as_dict(), "oracle_kind": oracle.kind, "oracle_return": oracle.mean_return}
+    return PhaseCache(out_dir, settings, version=PHASES_VERSION)
+
+
+def _phase_names(seed: int) -> list[str]:
+    return [f"seed{seed}_learners", *(f"seed{seed}_{m}" for m in METHODS)]
+
+
+def _fit_learners(
+    config: NeuralConfig, env: gym.Env[Any, Any], seed: int, oracle: Oracle, progress: Callable[[str], None]
+) -> tuple[NeuralAdvantageLearner, NeuralRegretLearner, int]:
+    first, second = collect_segment_pairs(config, env, oracle, seed)
     if config.teacher == "regret":
         if oracle.oracle is None:
             raise ValueError("--teacher regret needs an advantage oracle (--oracle tabular, dqn or cached)")
@@ -342,99 +387,100 @@ def run_seed(
     regret = NeuralRegretLearner(env.observation_space, env.action_space, gamma=config.gamma, **kw).learn(
         prefs
     )
-    models = {"advantage": advantage, "regret": regret}
-    learners = {
-        name: {
-            "saved": str(lr.save(out_dir / MODELS_FOLDER / f"seed{seed}" / name).relative_to(out_dir)),
-            "epochs": lr.epochs_done_,
-            "best_epoch": lr.best_epoch_,
-            "val_loss": lr.best_val_loss_,
-            "train_seconds": round(lr.train_time_, 3),
-            "pair_epochs_per_second": round(lr.pair_epochs_per_second_, 1),
-        }
-        for name, lr in models.items()
-    }
     progress(f"seed {seed}: learners fitted")
+    return advantage, regret, len(prefs)
+
+
+def run_seed(
+    config: NeuralConfig,
+    seed: int,
+    oracle: Oracle,
+    out_dir: Path,
+    progress: Callable[[str], None] = lambda _: None,
+    cache: PhaseCache | None = None,
+) -> dict[str, Any]:
+    """One seed of the comparison: ``{"methods": {name: {"true_return", "scaled_return"}}, "curves":
+        {ppo method: [(timesteps, true return), ...]}, "learners": {...}}``.
+
+        Its phases (the learners' fit statistics, then each method) are kept in ``cache`` (default: the run
+        folder's, :func:`phase_cache`); stored ones are read back, and the learners are fitted only if a
+        method that needs them is missing: loaded from ``models/`` where the run saved them, else fitted
+    again (deterministically: same seed, same networks)."""
+    cache = cache if cache is not None else phase_cache(config, oracle, out_dir)
+    env = make_env(config)
+    exact = (
+        PolicyEvaluator.from_mdp(cast("RewardMDP", env.unwrapped), gamma=config.gamma)
+        if _tabular(env)
+        else None
+    )
+    fitted: list[tuple[NeuralAdvantageLearner, NeuralRegretLearner, int]] = []
+    stored_fit: list[Mapping[str, Any]] = []
+
+    def learners() -> tuple[NeuralAdvantageLearner, NeuralRegretLearner, int]:
+        if not fitted and stored_fit:  # a resumed seed: the learners saved by the run, if readable
+            with contextlib.suppress(ValueError, KeyError, TypeError):
+                saved = stored_fit[0]["learners"]
+                advantage = NeuralAdvantageLearner.load(out_dir / saved["advantage"]["saved"], config.device)
+                regret = NeuralRegretLearner.load(out_dir / saved["regret"]["saved"], config.device)
+                fitted.append((advantage, regret, int(stored_fit[0]["n_pairs"])))
+                progress(f"seed {seed}: learners loaded from {out_dir / MODELS_FOLDER}")
+        if not fitted:
+            fitted.append(_fit_learners(config, env, seed, oracle, progress))
+        return fitted[0]
+
+    def fit_stats() -> dict[str, Any]:
+        advantage, regret, n_pairs = learners()
+        stats: dict[str, dict[str, Any]] = {}
+        for name, lr in (("advantage", advantage), ("regret", regret)):
+            saved = lr.save(out_dir / MODELS_FOLDER / f"seed{seed}" / name)
+            stats[name] = {
+                "saved": str(saved.relative_to(out_dir)),
+                "epochs": lr.epochs_done_,
+                "best_epoch": lr.best_epoch_,
+                "val_loss": lr.best_val_loss_,
+                "train_seconds": round(lr.train_time_, 3),
+                "pair_epochs_per_second": round(lr.pair_epochs_per_second_, 1),
+            }
+        return {"n_pairs": n_pairs, "learners": stats}
+
+    fit = cache.run(f"seed{seed}_learners", fit_stats)
+    if not fitted:
+        stored_fit.append(fit)
     methods: dict[str, dict[str, Any]] = {
-        "greedy_advantage": _score(advantage.greedy_policy(), config, env, seed, exact)
-    }
-    rewards = {
-        "ppo_partial_return": ActionValueReward(advantage),
-        "ppo_regret": ActionValueReward(regret),
-        "ppo_true_reward": None,
+        "greedy_advantage": cache.run(
+            f"seed{seed}_greedy_advantage",
+            lambda: _score(learners()[0].greedy_policy(), config, env, seed, exact),
+        )
     }
     curves: dict[str, list[tuple[int, float]]] = {}
-    for name, reward in rewards.items():
-        model, curves[name] = _ppo(config, seed, reward, out_dir / "tb" / f"{name}_seed{seed}")
-        methods[name] = _score(model, config, env, seed, exact)
-        progress(f"seed {seed}: {name} true return {methods[name]['true_return']:.2f}")
-    random_score = _score(RandomPolicy(discrete_actions(env.action_space), seed), config, env, seed, None)
-    methods["random"] = {**random_score, "scaled_return": 0.0 if exact is not None else None}
-    return {"seed": seed, "n_pairs": len(prefs), "methods": methods, "curves": curves, "learners": learners}
-
-
-def _mean(values: Sequence[float | None]) -> float | None:
-    if not values or any(v is None for v in values):
-        return None
-    return float(np.mean([cast("float", v) for v in values]))
-
-
-def summarize(config: NeuralConfig, per_seed: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """``results.json``: ``{"env", "teacher", "n_pairs", "methods": {name: {"true_return",
-    "true_return_std", "scaled_return"}}}`` (means and standard deviations over seeds)."""
-    methods = {}
-    for name in METHODS:
-        returns = [float(s["methods"][name]["true_return"]) for s in per_seed]
-        methods[name] = {
-            "true_return": float(np.mean(returns)),
-            "true_return_std": float(np.std(returns)) if len(returns) > 1 else 0.0,
-            "scaled_return": _mean([s["methods"][name]["scaled_return"] for s in per_seed]),
-        }
-    n_pairs = [int(s["n_pairs"]) for s in per_seed]
-    return {
-        "env": config.env_id,
-        "teacher": config.teacher,
-        "n_pairs": round(float(np.mean(n_pairs))) if n_pairs else 0,
-        "methods": methods,
-    }
-
-
-def curve_bands(per_seed: Sequence[Mapping[str, Any]], method: str) -> tuple[NDArray[np.float64], ...]:
-    """``(timesteps, mean, std)`` of a PPO method's true-return curve over seeds (on the shortest grid)."""
-    curves = [np.asarray(s["curves"][method], dtype=np.float64) for s in per_seed if s["curves"].get(method)]
-    if not curves:
-        empty = np.zeros(0)
-        return empty, empty, empty
-    n = min(len(c) for c in curves)
-    stack = np.stack([c[:n] for c in curves])
-    return stack[0, :, 0], stack[:, :, 1].mean(axis=0), stack[:, :, 1].std(axis=0)
-
-
-def plot_curves(
-    per_seed: Sequence[Mapping[str, Any]], summary: Mapping[str, Any], oracle: Oracle, path: Path
-) -> Path:
-    """``curves.png``: PPO's true return against timesteps (mean ± std over seeds, shaded), with greedy
-    Â*, random and the oracle as horizontal lines."""
-    from rlhf.plotting import pyplot, save_figure
-
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.2))
     for name in PPO_METHODS:
-        x, mean, std = curve_bands(per_seed, name)
-        if x.size:
-            (line,) = ax.plot(x, mean, label=name)
-            ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
-    styles = {"greedy_advantage": ("k", "--"), "random": ("grey", ":")}
-    for name, (color, style) in styles.items():
-        ax.axhline(summary["methods"][name]["true_return"], color=color, linestyle=style, label=name)
-    if oracle.mean_return is not None:
-        ax.axhline(oracle.mean_return, color="tab:green", linestyle="-.", label=f"oracle ({oracle.kind})")
-    ax.set_xlabel("PPO timesteps")
-    ax.set_ylabel("true return (mean over episodes)")
-    n = len(per_seed)
-    ax.set_title(f"{summary['env']}: {summary['teacher']} teacher, {summary['n_pairs']} pairs, {n} seed(s)")
-    ax.legend(fontsize=8)
-    return save_figure(fig, path)
+
+        def ppo(name: str = name) -> dict[str, Any]:
+            reward = None
+            if name == "ppo_partial_return":
+                reward = ActionValueReward(learners()[0])
+            elif name == "ppo_regret":
+                reward = ActionValueReward(learners()[1])
+            model, points = _ppo(config, seed, reward, out_dir / "tb" / f"{name}_seed{seed}")
+            return {**_score(model, config, env, seed, exact), "curve": np.asarray(points, dtype=np.float64)}
+
+        stored = cache.run(f"seed{seed}_{name}", ppo)
+        curves[name] = [(int(t), float(r)) for t, r in np.asarray(stored.pop("curve")).reshape(-1, 2)]
+        methods[name] = stored
+        progress(f"seed {seed}: {name} true return {methods[name]['true_return']:.2f}")
+
+    def random_score() -> dict[str, Any]:
+        score = _score(RandomPolicy(discrete_actions(env.action_space), seed), config, env, seed, None)
+        return {**score, "scaled_return": 0.0 if exact is not None else None}
+
+    methods["random"] = cache.run(f"seed{seed}_random", random_score)
+    return {
+        "seed": seed,
+        "n_pairs": int(fit["n_pairs"]),
+        "methods": methods,
+        "curves": curves,
+        "learners": fit["learners"],
+    }
 
 
 def run_comparison(
@@ -446,7 +492,12 @@ def run_comparison(
     """All seeds; writes ``results.json`` (:func:`summarize`), ``details.json`` (per seed: methods,
     learners, curves; the oracle), ``curves.png``, TensorBoard logs under ``tb/`` and the fitted
     learners under ``models/seed{N}/advantage`` and ``.../regret`` (``NeuralLearner.load``); returns the
-    summary."""
+    summary. Finished phases are kept in ``out_dir/phases/`` (:func:`phase_cache`): run again after a
+    stop, it resumes.
+
+    Raises:
+        RunInterrupted: Ctrl-C or SIGTERM (as ``KeyboardInterrupt``); the finished phases are kept.
+    """
     import torch
 
     from rlhf.io import write_json
@@ -454,14 +505,24 @@ def run_comparison(
     env = make_env(config)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small MLPs (PPO, DQN, the learners): one thread is fastest on a shared CPU
+    total = len(seeds) * len(_phase_names(0))
+    cache: PhaseCache | None = None
     try:
         oracle = make_oracle(config, env, out_dir)
         if oracle.mean_return is not None:
             progress(f"oracle ({oracle.kind}): true return {oracle.mean_return:.2f}")
-        per_seed = [run_seed(config, int(s), oracle, out_dir, progress) for s in seeds]
+        cache = phase_cache(config, oracle, out_dir)
+        stored = sum(cache.stored(n) for s in seeds for n in _phase_names(int(s)))
+        if stored:
+            progress(f"resuming: {stored} of {total} phases already done in {out_dir}")
+        per_seed = [run_seed(config, int(s), oracle, out_dir, progress, cache) for s in seeds]
+    except KeyboardInterrupt as e:
+        if isinstance(e, RunInterrupted) or cache is None:
+            raise
+        raise cache.interrupted(total, e) from None
     finally:
         torch.set_num_threads(threads)
-    summary = summarize(config, per_seed)
+    summary = summarize(config.env_id, config.teacher, per_seed)
     details = {
         "config": config.as_dict(),
         "seeds": [int(s) for s in seeds],
@@ -469,6 +530,6 @@ def run_comparison(
         "per_seed": per_seed,
     }
     write_json(out_dir / "details.json", details)
-    plot_curves(per_seed, summary, oracle, out_dir / "curves.png")
+    plot_curves(per_seed, summary, oracle.kind, oracle.mean_return, out_dir / "curves.png")
     write_json(out_dir / "results.json", summary)
     return summary

@@ -1,0 +1,144 @@
+"""Issue 10's classic-control table (CartPole-v1, Acrobot-v1, MountainCar-v0): oracles and results.
+
+``adopt-oracle``: turn an SB3 ``DQN`` checkpoint (e.g. the best ``EvalCallback`` checkpoint of
+``benchmarks/peers``' oracle training) into the oracle folder of ``train.py neural --oracle cached
+--oracle-dir DIR`` (``model.zip`` + ``config.json`` in :mod:`rlhf.teachers.dqn`'s format), after
+measuring its greedy return over 20 episodes the way :func:`rlhf.teachers.train_dqn_oracle` does
+(evaluation env seeded ``seed + 1``)::
+
+    python benchmarks/classic_control.py adopt-oracle --env CartPole-v1 \\
+        --model /work/peers-out/oracles/CartPole-v1/sb3/best_model.zip --out /work/runs-classic10/oracles/CartPole-v1
+
+``table``: the markdown table of true returns of finished runs (also of the finished seeds of a
+stopped run, read from its ``phases/``), with the oracle's return as the ceiling::
+
+    python benchmarks/classic_control.py table /work/runs-classic10/cartpole ...
+
+Only adopt checkpoints you trust: SB3 model files may hold pickled Python objects.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rlhf.experiments.neural_report import METHODS
+from rlhf.io import read_json, write_json
+
+
+def adopt_oracle(
+    env_id: str, model_path: Path, out: Path, seed: int = 0, episodes: int = 20
+) -> dict[str, Any]:
+    import gymnasium as gym
+    import stable_baselines3
+    import torch
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    from rlhf.teachers.dqn import ORACLE_FORMAT, ORACLE_FORMAT_VERSION
+
+    torch.set_num_threads(1)
+    model = DQN.load(model_path, device="cpu")
+    start = time.process_time()
+    returns, _ = evaluate_policy(
+        model,
+        make_vec_env(env_id, n_envs=1, seed=seed + 1),
+        n_eval_episodes=episodes,
+        deterministic=True,
+        return_episode_rewards=True,
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / ".model.tmp.zip"
+    shutil.copyfile(model_path, tmp)
+    os.replace(tmp, out / "model.zip")
+    config = {
+        "format": ORACLE_FORMAT,
+        "format_version": ORACLE_FORMAT_VERSION,
+        "settings": {"env_id": env_id, "adopted_from": str(model_path), "eval_seed": seed + 1},
+        "mean_return": float(np.mean(returns)),
+        "std_return": float(np.std(returns)),
+        "n_eval_episodes": episodes,
+        "eval_cpu_seconds": round(time.process_time() - start, 2),
+        "versions": {
+            "stable_baselines3": stable_baselines3.__version__,
+            "torch": torch.__version__,
+            "gymnasium": gym.__version__,
+        },
+    }
+    write_json(out / "config.json", config)  # last: a folder without it is not an oracle
+    return config
+
+
+def _seed_rows(run: Path) -> tuple[dict[str, Any], dict[int, dict[str, float]]]:
+    """The run's config and, per seed with every method stored in ``phases/``, the true returns."""
+    config = read_json(run / "config.json")
+    per_seed: dict[int, dict[str, float]] = {}
+    for seed in config["seeds"]:
+        row = {}
+        for name in METHODS:
+            path = run / "phases" / f"seed{seed}_{name}.json"
+            if path.is_file():
+                row[name] = float(read_json(path)["values"]["true_return"])
+        if len(row) == len(METHODS):
+            per_seed[int(seed)] = row
+    return config, per_seed
+
+
+def table(runs: list[Path]) -> str:
+    head = "| env | segments | seeds | oracle | " + " | ".join(METHODS) + " |"
+    lines = [head, "|" + "---|" * (4 + len(METHODS))]
+    for run in runs:
+        config, per_seed = _seed_rows(run)
+        oracle_dir = Path(config.get("oracle_dir") or run / "oracle")
+        oracle = read_json(oracle_dir / "config.json")
+        seeds = sorted(per_seed)
+        partial = (
+            ""
+            if len(seeds) == len(config["seeds"])
+            else f" (partial: {len(seeds)} of {len(config['seeds'])})"
+        )
+        cells = []
+        for name in METHODS:
+            values = [per_seed[s][name] for s in seeds]
+            cells.append(f"{np.mean(values):.1f} ± {np.std(values):.1f}" if values else "—")
+        source = config["segment_policy"]
+        if source == "oracle":
+            source = f"oracle, ε = {config['segment_epsilon']}"
+        lines.append(
+            f"| {config['env_id']} | {source} | {seeds}{partial} | {oracle['mean_return']:.1f} ± "
+            f"{oracle['std_return']:.1f} | " + " | ".join(cells) + " |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="what", required=True)
+    adopt = sub.add_parser("adopt-oracle")
+    adopt.add_argument("--env", required=True)
+    adopt.add_argument("--model", type=Path, required=True)
+    adopt.add_argument("--out", type=Path, required=True)
+    tab = sub.add_parser("table")
+    tab.add_argument("runs", type=Path, nargs="+")
+    args = parser.parse_args(argv)
+    if args.what == "adopt-oracle":
+        config = adopt_oracle(args.env, args.model, args.out)
+        print(
+            f"{args.env}: greedy return {config['mean_return']:.2f} ± {config['std_return']:.2f} over "
+            f"{config['n_eval_episodes']} episodes -> {args.out}"
+        )
+    else:
+        print(table(args.runs))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
