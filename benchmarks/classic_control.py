@@ -14,6 +14,13 @@ stopped run, read from its ``phases/``), with the oracle's return as the ceiling
 
     python benchmarks/classic_control.py table /work/runs-classic10/cartpole ...
 
+``coverage``: how much of the oracle's own trajectories the segments of each source cover (per
+observation entry, the 1-99 % range of the segments' observations, and the distance from each state of
+the greedy oracle to the nearest segment observation, in units of the oracle states' standard
+deviation per entry)::
+
+    python benchmarks/classic_control.py coverage --env CartPole-v1 --oracle-dir /work/runs-classic10/oracles/CartPole-v1
+
 Only adopt checkpoints you trust: SB3 model files may hold pickled Python objects.
 """
 
@@ -77,6 +84,46 @@ def adopt_oracle(
     return config
 
 
+def coverage(env_id: str, oracle_dir: Path, n_pairs: int, epsilon: float, episodes: int = 5) -> str:
+    import torch
+    from scipy.spatial import cKDTree
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from rlhf.experiments.neural import NeuralConfig, Oracle, collect_segment_pairs, make_env
+    from rlhf.rollouts import collect_trajectories
+    from rlhf.teachers import DQNAdvantageOracle
+
+    torch.set_num_threads(1)
+    dqn = DQNAdvantageOracle.load(oracle_dir, device="cpu")
+    oracle = Oracle(dqn, "cached", dqn.mean_return)
+    greedy = np.concatenate(
+        [
+            t.observations
+            for t in collect_trajectories(
+                make_vec_env(env_id, n_envs=1, seed=7), dqn, episodes * 500, np.random.default_rng(7)
+            )
+        ]
+    )
+    lines = [f"{env_id}: the greedy oracle's {len(greedy)} states, 1-99 % per entry:"]
+    lines.append(
+        "  oracle  " + "  ".join(f"[{a:+.2f}, {b:+.2f}]" for a, b in np.percentile(greedy, [1, 99], axis=0).T)
+    )
+    for source, eps in (("random", 0.0), ("oracle", epsilon)):
+        config = NeuralConfig(env_id, n_pairs=n_pairs, segment_policy=source, segment_epsilon=eps)  # type: ignore[arg-type]
+        first, second = collect_segment_pairs(config, make_env(config), oracle, 0)
+        obs = np.concatenate([first.observations, second.observations]).reshape(-1, greedy.shape[1])
+        scale = greedy.std(axis=0) + 1e-8
+        dist, _ = cKDTree(obs / scale).query(greedy / scale)
+        near = np.percentile(dist, [50, 95])
+        ranges = "  ".join(f"[{a:+.2f}, {b:+.2f}]" for a, b in np.percentile(obs, [1, 99], axis=0).T)
+        name = source if source == "random" else f"oracle, eps={eps}"
+        lines.append(
+            f"  {name:<15} {ranges}   distance of a greedy-oracle state to the nearest segment state "
+            f"(in the oracle's standard deviations): median {near[0]:.3f}, 95 % {near[1]:.3f}"
+        )
+    return "\n".join(lines)
+
+
 def _seed_rows(run: Path) -> tuple[dict[str, Any], dict[int, dict[str, float]]]:
     """The run's config and, per seed with every method stored in ``phases/``, the true returns."""
     config = read_json(run / "config.json")
@@ -126,6 +173,11 @@ def main(argv: list[str] | None = None) -> int:
     adopt.add_argument("--env", required=True)
     adopt.add_argument("--model", type=Path, required=True)
     adopt.add_argument("--out", type=Path, required=True)
+    cov = sub.add_parser("coverage")
+    cov.add_argument("--env", required=True)
+    cov.add_argument("--oracle-dir", type=Path, required=True)
+    cov.add_argument("--n-pairs", type=int, default=5000)
+    cov.add_argument("--epsilon", type=float, default=0.5)
     tab = sub.add_parser("table")
     tab.add_argument("runs", type=Path, nargs="+")
     args = parser.parse_args(argv)
@@ -135,6 +187,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{args.env}: greedy return {config['mean_return']:.2f} ± {config['std_return']:.2f} over "
             f"{config['n_eval_episodes']} episodes -> {args.out}"
         )
+    elif args.what == "coverage":
+        print(coverage(args.env, args.oracle_dir, args.n_pairs, args.epsilon))
     else:
         print(table(args.runs))
     return 0
