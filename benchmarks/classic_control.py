@@ -21,6 +21,12 @@ deviation per entry)::
 
     python benchmarks/classic_control.py coverage --env CartPole-v1 --oracle-dir /work/runs-classic10/oracles/CartPole-v1
 
+``diagnose``: refit a run's learners for one seed (the same bytes as the run) and compare the learned
+return (the sum of r̂ or Â* over an episode) of the oracle's episodes with that of a random policy's,
+whose episodes end early — what PPO on the learned reward is asked to prefer::
+
+    python benchmarks/classic_control.py diagnose /work/runs-classic10/cartpole --seed 0
+
 Only adopt checkpoints you trust: SB3 model files may hold pickled Python objects.
 """
 
@@ -124,6 +130,75 @@ def coverage(env_id: str, oracle_dir: Path, n_pairs: int, epsilon: float, episod
     return "\n".join(lines)
 
 
+def _episodes(env_id: str, policy: Any, n: int, seed: int) -> list[Any]:
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from rlhf.rollouts import collect_trajectories
+
+    trajectories = collect_trajectories(
+        make_vec_env(env_id, n_envs=1, seed=seed), policy, n * 500, np.random.default_rng(seed)
+    )
+    return trajectories[:n]
+
+
+class ConstantAction:
+    """Always the same action (SB3's predict contract): on CartPole it ends an episode within ~10 steps."""
+
+    def __init__(self, action: int) -> None:
+        self.action = action
+
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = False
+    ) -> tuple[Any, Any]:
+        return np.full(np.asarray(observation).shape[0], self.action, dtype=np.int64), state
+
+
+def diagnose(run: Path, seed: int, episodes: int = 10) -> str:
+    import dataclasses
+
+    import torch
+
+    from rlhf.experiments.neural import NeuralConfig, Oracle, fit_learners, make_env
+    from rlhf.teachers import DQNAdvantageOracle
+
+    torch.set_num_threads(1)
+    stored = read_json(run / "config.json")
+    names = {f.name for f in dataclasses.fields(NeuralConfig)}
+    kwargs = {k: v for k, v in stored.items() if k in names}
+    config = NeuralConfig(**{**kwargs, "hidden_sizes": tuple(kwargs["hidden_sizes"])})
+    dqn = DQNAdvantageOracle.load(Path(config.oracle_dir or run / "oracle"), device="cpu")
+    oracle = Oracle(dqn, "cached", dqn.mean_return)
+    advantage, regret, n_pairs = fit_learners(config, make_env(config), seed, oracle)
+    lines = [
+        f"{config.env_id}, seed {seed}, {n_pairs} pairs: per episode, mean ± std over {episodes} episodes"
+    ]
+    lines.append(
+        "| policy | length | true return | Σ Â* (partial-return fit) | Σ r̂ (regret fit) | Σ max_a Â* |"
+    )
+    lines.append("|---|---|---|---|---|---|")
+    policies: list[tuple[str, Any]] = [("oracle (greedy)", dqn), ("random", None)]
+    policies += [(f"always action {a}", ConstantAction(a)) for a in range(dqn.n_actions)]
+    for name, policy in policies:
+        rows = []
+        for t in _episodes(config.env_id, policy, episodes, 100 + seed):
+            obs, act = t.observations[:-1], t.actions
+            adv, rew = advantage.action_values(obs), regret.action_values(obs)
+            idx = np.arange(len(act))
+            rows.append(
+                (
+                    len(act),
+                    float(np.sum(t.rewards)),
+                    adv[idx, act].sum(),
+                    rew[idx, act].sum(),
+                    adv.max(axis=1).sum(),
+                )
+            )
+        a = np.asarray(rows)
+        cells = " | ".join(f"{m:.2f} ± {s:.2f}" for m, s in zip(a.mean(axis=0), a.std(axis=0), strict=True))
+        lines.append(f"| {name} | {cells} |")
+    return "\n".join(lines)
+
+
 def _seed_rows(run: Path) -> tuple[dict[str, Any], dict[int, dict[str, float]]]:
     """The run's config and, per seed with every method stored in ``phases/``, the true returns."""
     config = read_json(run / "config.json")
@@ -178,6 +253,9 @@ def main(argv: list[str] | None = None) -> int:
     cov.add_argument("--oracle-dir", type=Path, required=True)
     cov.add_argument("--n-pairs", type=int, default=5000)
     cov.add_argument("--epsilon", type=float, default=0.5)
+    diag = sub.add_parser("diagnose")
+    diag.add_argument("run", type=Path)
+    diag.add_argument("--seed", type=int, default=0)
     tab = sub.add_parser("table")
     tab.add_argument("runs", type=Path, nargs="+")
     args = parser.parse_args(argv)
@@ -187,6 +265,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{args.env}: greedy return {config['mean_return']:.2f} ± {config['std_return']:.2f} over "
             f"{config['n_eval_episodes']} episodes -> {args.out}"
         )
+    elif args.what == "diagnose":
+        print(diagnose(args.run, args.seed))
     elif args.what == "coverage":
         print(coverage(args.env, args.oracle_dir, args.n_pairs, args.epsilon))
     else:

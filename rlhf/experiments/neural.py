@@ -72,6 +72,7 @@ __all__ = [
     "check_oracle",
     "collect_segment_pairs",
     "curve_bands",
+    "fit_learners",
     "make_env",
     "make_oracle",
     "plot_curves",
@@ -362,9 +363,15 @@ def _phase_names(seed: int) -> list[str]:
     return [f"seed{seed}_learners", *(f"seed{seed}_{m}" for m in METHODS)]
 
 
-def _fit_learners(
-    config: NeuralConfig, env: gym.Env[Any, Any], seed: int, oracle: Oracle, progress: Callable[[str], None]
+def fit_learners(
+    config: NeuralConfig,
+    env: gym.Env[Any, Any],
+    seed: int,
+    oracle: Oracle,
+    progress: Callable[[str], None] = lambda _: None,
 ) -> tuple[NeuralAdvantageLearner, NeuralRegretLearner, int]:
+    """The seed's pairs (:func:`collect_segment_pairs`), labelled by the teacher, and both learners fitted
+    on them: ``(Â* learner, regret learner, number of labelled pairs)`` (deterministic in ``seed``)."""
     first, second = collect_segment_pairs(config, env, oracle, seed)
     if config.teacher == "regret":
         if oracle.oracle is None:
@@ -425,7 +432,7 @@ def run_seed(
                 fitted.append((advantage, regret, int(stored_fit[0]["n_pairs"])))
                 progress(f"seed {seed}: learners loaded from {out_dir / MODELS_FOLDER}")
         if not fitted:
-            fitted.append(_fit_learners(config, env, seed, oracle, progress))
+            fitted.append(fit_learners(config, env, seed, oracle, progress))
         return fitted[0]
 
     def fit_stats() -> dict[str, Any]:
