@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -139,6 +140,13 @@ def test_a_stopped_run_resumes_from_its_phases(tmp_path: Path, capsys: pytest.Ca
     assert resumed["methods"]["greedy_advantage"]["true_return"] == 12345.0
     meta["values"]["true_return"] = json.loads(fresh)["methods"]["greedy_advantage"]["true_return"]
     (phases / "seed1_greedy_advantage.json").write_text(json.dumps(meta))
-    (phases / "seed1_ppo_regret.json").unlink()  # needs the learners again: refitted, same bytes
+    (phases / "seed1_ppo_regret.json").unlink()  # needs the learners again: loaded from models/
+    capsys.readouterr()
     assert main(argv) == 0
+    assert "seed 1: learners loaded from" in capsys.readouterr().out
+    assert (out / "results.json").read_bytes() == fresh
+    shutil.rmtree(out / "models")  # without the saved learners they are fitted again: the same bytes
+    (phases / "seed1_ppo_regret.json").unlink()
+    assert main(argv) == 0
+    assert "learners loaded" not in capsys.readouterr().out
     assert (out / "results.json").read_bytes() == fresh
