@@ -9,8 +9,8 @@ measuring its greedy return over 20 episodes the way :func:`rlhf.teachers.train_
     python benchmarks/classic_control.py adopt-oracle --env CartPole-v1 \\
         --model /work/peers-out/oracles/CartPole-v1/sb3/best_model.zip --out /work/runs-classic10/oracles/CartPole-v1
 
-``table``: the markdown table of true returns of finished runs (also of the finished seeds of a
-stopped run, read from its ``phases/``), with the oracle's return as the ceiling::
+``table``: the markdown tables of true returns (mean ± std over seeds, and every seed's) of runs,
+finished or not (read from their ``phases/``), with the oracle's return as the ceiling::
 
     python benchmarks/classic_control.py table /work/runs-classic10/cartpole ...
 
@@ -199,45 +199,55 @@ def diagnose(run: Path, seed: int, episodes: int = 10) -> str:
     return "\n".join(lines)
 
 
-def _seed_rows(run: Path) -> tuple[dict[str, Any], dict[int, dict[str, float]]]:
-    """The run's config and, per seed with every method stored in ``phases/``, the true returns."""
+def _method_returns(run: Path) -> tuple[dict[str, Any], dict[str, dict[int, float]]]:
+    """The run's config and, per method, the true return of every seed stored in ``phases/``."""
     config = read_json(run / "config.json")
-    per_seed: dict[int, dict[str, float]] = {}
+    returns: dict[str, dict[int, float]] = {name: {} for name in METHODS}
     for seed in config["seeds"]:
-        row = {}
         for name in METHODS:
             path = run / "phases" / f"seed{seed}_{name}.json"
             if path.is_file():
-                row[name] = float(read_json(path)["values"]["true_return"])
-        if len(row) == len(METHODS):
-            per_seed[int(seed)] = row
-    return config, per_seed
+                returns[name][int(seed)] = float(read_json(path)["values"]["true_return"])
+    return config, returns
 
 
 def table(runs: list[Path]) -> str:
-    head = "| env | segments | seeds | oracle | " + " | ".join(METHODS) + " |"
-    lines = [head, "|" + "---|" * (4 + len(METHODS))]
+    """One row per run: the oracle's return and, per method, mean ± std over the seeds finished (the
+    number of seeds in brackets where it is not all of them)."""
+    head = "| env | segments | oracle (ceiling) | " + " | ".join(METHODS) + " |"
+    lines = [head, "|" + "---|" * (3 + len(METHODS))]
     for run in runs:
-        config, per_seed = _seed_rows(run)
+        config, returns = _method_returns(run)
         oracle_dir = Path(config.get("oracle_dir") or run / "oracle")
         oracle = read_json(oracle_dir / "config.json")
-        seeds = sorted(per_seed)
-        partial = (
-            ""
-            if len(seeds) == len(config["seeds"])
-            else f" (partial: {len(seeds)} of {len(config['seeds'])})"
-        )
         cells = []
         for name in METHODS:
-            values = [per_seed[s][name] for s in seeds]
-            cells.append(f"{np.mean(values):.1f} ± {np.std(values):.1f}" if values else "—")
+            values = list(returns[name].values())
+            n = (
+                ""
+                if len(values) == len(config["seeds"])
+                else f" ({len(values)} of {len(config['seeds'])} seeds)"
+            )
+            cells.append(f"{np.mean(values):.1f} ± {np.std(values):.1f}{n}" if values else "not run yet")
         source = config["segment_policy"]
         if source == "oracle":
             source = f"oracle, ε = {config['segment_epsilon']}"
         lines.append(
-            f"| {config['env_id']} | {source} | {seeds}{partial} | {oracle['mean_return']:.1f} ± "
-            f"{oracle['std_return']:.1f} | " + " | ".join(cells) + " |"
+            f"| {config['env_id']} | {source} | {oracle['mean_return']:.1f} ± {oracle['std_return']:.1f} | "
+            + " | ".join(cells)
+            + " |"
         )
+    return "\n".join(lines)
+
+
+def per_seed(runs: list[Path]) -> str:
+    """Every seed's true return per method."""
+    lines = ["| env | seed | " + " | ".join(METHODS) + " |", "|" + "---|" * (2 + len(METHODS))]
+    for run in runs:
+        config, returns = _method_returns(run)
+        for seed in config["seeds"]:
+            cells = [f"{returns[m][seed]:.1f}" if seed in returns[m] else "—" for m in METHODS]
+            lines.append(f"| {config['env_id']} | {seed} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -271,6 +281,8 @@ def main(argv: list[str] | None = None) -> int:
         print(coverage(args.env, args.oracle_dir, args.n_pairs, args.epsilon))
     else:
         print(table(args.runs))
+        print()
+        print(per_seed(args.runs))
     return 0
 
 
