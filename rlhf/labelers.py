@@ -129,8 +129,9 @@ class TransitionReward:
         out: NDArray[np.float64] = self(states[:, :-1], segments.actions, states[:, 1:]).sum(axis=1)
         return out
 
-    def expected(self) -> NDArray[np.float64]:
-        """``(S, A)``: ``R(s, a) = Σ_s' P(s'|s, a) r(s, a, s')``, summed over the non-zeros of ``P`` only."""
+    def expected(self, drop_next: NDArray[np.bool_] | None = None) -> NDArray[np.float64]:
+        """``(S, A)``: ``R(s, a) = Σ_s' P(s'|s, a) r(s, a, s')``, summed over the non-zeros of ``P`` only
+        (and over the next states ``s'`` where ``drop_next (S,)`` is false, if given)."""
         s_count, a_count = self.n_states, self.n_actions
         p = self.mdp.transition
         if sp.issparse(p):
@@ -140,6 +141,9 @@ class TransitionReward:
             flat = np.asarray(p).reshape(s_count * a_count, s_count)
             rows, cols = np.nonzero(flat)
             probs = flat[rows, cols]
+        if drop_next is not None:
+            keep = ~np.asarray(drop_next, dtype=bool)[cols]
+            rows, cols, probs = rows[keep], cols[keep], probs[keep]
         r = self(rows // a_count, rows % a_count, cols)
         expected = np.bincount(rows, weights=probs * r, minlength=s_count * a_count).astype(np.float64)
         return expected.reshape(s_count, a_count)

@@ -320,10 +320,9 @@ def released_values(arrays: MDPArrays, stats: SegmentStatistics) -> NDArray[np.f
     with the reward of every transition *into* a terminal state set to 0 (what the released code's
     successor features compute, REFERENCE A4)."""
     term = np.asarray(arrays.terminal_mask, dtype=bool)
-    p = np.asarray(arrays.transition_matrix, dtype=np.float64)
-    reward = np.where(term[None, None, :], 0.0, np.asarray(stats.reward))
     policy = max_entropy_optimal_policy(np.asarray(stats.advantages))
-    return policy_evaluation(arrays.transition, (p * reward).sum(axis=2), policy, term, stats.gamma)
+    reward = stats.reward.expected(drop_next=term)
+    return policy_evaluation(arrays.transition, reward, policy, term, stats.gamma)
 
 
 def _labels(
