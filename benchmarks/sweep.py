@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Time the full Fig.-7 sweep and report where the time goes (issue 5: target < 15 min on 2 cores).
+"""Time the full Fig.-7 sweep and report where the time goes (issue 5: < 15 min on 2 cores; issue 12: ≤ 5 min).
 
     python benchmarks/sweep.py                        # 100 MDPs × 6 sizes × 2 models × 2 label kinds, 2 workers
     python benchmarks/sweep.py --n-mdps 10 --sizes 300 100000
@@ -34,7 +34,8 @@ import train  # noqa: E402
 from rlhf.experiments.runner import load_finished_cells  # noqa: E402
 from rlhf.io import write_json  # noqa: E402
 
-TARGET_SECONDS = 15 * 60
+TARGET_SECONDS = 5 * 60
+"""Issue 12's target for the full sweep on 2 cores (issue 5 asked for 15 min)."""
 
 
 def _cell_seconds(rec: dict) -> dict[str, float]:
