@@ -29,11 +29,11 @@ import torch
 from numpy.typing import NDArray
 
 from rlhf.learners._gradients import ScoreVJP, TrainingData, analytic_gradient, loss_and_gradients
-from rlhf.learners._pair_statistics import Targets, training_targets
+from rlhf.learners._pair_statistics import GroupedLabels, Targets, training_targets
 from rlhf.learners._training import objective
 from rlhf.models import PairBatch, PreferenceModel, ScoreModel
 
-__all__ = ["QuasiNewtonResult", "fit_quasi_newton"]
+__all__ = ["LogisticFit", "QuasiNewtonResult", "fit_logistic_newton", "fit_quasi_newton"]
 
 Closure = Callable[[], tuple[float, list[torch.Tensor]]]
 
@@ -151,3 +151,85 @@ def fit_quasi_newton(
     assign(np.asarray(res.x, dtype=np.float64))
     final, _ = closure()
     return QuasiNewtonResult(final, int(res.nit), int(res.nfev), bool(res.success), str(res.message))
+
+
+@dataclass(frozen=True)
+class LogisticFit:
+    """What one bounded Newton fit of a logistic model did (:func:`fit_logistic_newton`)."""
+
+    weights: torch.Tensor
+    """``(K,)``: the last accepted iterate."""
+    loss: float
+    """Its objective (Eq. 1 plus the L2 penalty)."""
+    n_iter: int
+    """Newton steps taken (each accepted by the line search)."""
+    converged: bool
+    """Whether the Newton decrement fell below the tolerance (else the iteration cap or the line search
+    stopped it: e.g. separable labels, whose optimum is at infinite scale)."""
+
+
+def fit_logistic_newton(
+    design: torch.Tensor,
+    targets: Targets,
+    w0: torch.Tensor,
+    *,
+    scale: float,
+    weight_decay: float,
+    max_iter: int,
+    tol: float = 1e-12,
+) -> LogisticFit:
+    """Minimise ``targets.loss(scale · design @ w) + weight_decay · ‖w‖² / 2`` over ``w`` from ``w0`` by
+    damped Newton steps (Armijo backtracking), at most ``max_iter`` of them.
+
+    The objective is convex in ``w``; every accepted step lowers it, so the result is never worse than
+    ``w0``. Labels that the design separates have their optimum at infinite scale; the iteration cap
+    bounds how far the fit goes along it (each step's length stays of the order of 1 / margin there).
+
+    Args:
+        design: ``(R, K)`` float64: the logit of row ``i`` is ``scale · design[i] @ w``.
+        targets: the labels of the rows (per pair, or merged rows with counts).
+        w0: ``(K,)`` float64 start.
+        scale: the Boltzmann scale β (fixed).
+        weight_decay: L2 penalty.
+        max_iter: cap on the Newton steps (>= 0).
+        tol: stop when half the squared Newton decrement ``−g·p / 2`` is below this.
+    """
+    n = targets.n_pairs
+    counts = targets.counts if isinstance(targets, GroupedLabels) else None
+    k = design.shape[1]
+    eye = torch.eye(k, dtype=design.dtype, device=design.device)
+
+    def objective_at(w: torch.Tensor) -> tuple[float, torch.Tensor]:
+        z = torch.mv(design, w).mul_(scale)
+        value = float(targets.loss(z)) + 0.5 * weight_decay * float(w @ w)
+        return value, z
+
+    w = w0.detach().to(dtype=design.dtype).clone()
+    loss, z = objective_at(w)
+    converged = False
+    steps = 0
+    for _ in range(max_iter):
+        g = torch.mv(design.T, targets.residual(z)).mul_(scale / n).add_(w, alpha=weight_decay)
+        p = torch.sigmoid(z)
+        h = p.mul_(1.0 - p)
+        if counts is not None:
+            h.mul_(counts)
+        hess = (design.T @ (design * h[:, None])).mul_(scale * scale / n).add_(eye, alpha=weight_decay)
+        ridge = 1e-12 * float(torch.diagonal(hess).abs().max()) + 1e-300
+        step = torch.linalg.solve(hess + ridge * eye, -g)
+        decrement = -float(g @ step)
+        if not decrement > 2.0 * tol:
+            converged = True
+            break
+        t = 1.0
+        while t > 1e-10:
+            trial_loss, trial_z = objective_at(w + t * step)
+            if trial_loss <= loss - 1e-4 * t * decrement:
+                break
+            t *= 0.5
+        else:
+            break  # no decrease along the Newton direction: at the optimum to round-off
+        w = w + t * step
+        loss, z = trial_loss, trial_z
+        steps += 1
+    return LogisticFit(w, loss, steps, converged)

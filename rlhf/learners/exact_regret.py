@@ -8,15 +8,16 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from rlhf.learners._training import objective
+from rlhf.learners._gradients import TrainingData
+from rlhf.learners._pair_statistics import TablePairs
+from rlhf.learners._second_order import fit_logistic_newton
+from rlhf.learners._training import data_objective
 from rlhf.learners.base import CallbackLike, Features, PreferenceLearner, TrainingDefaults
 from rlhf.learners.partial_return import PartialReturnLearner
-from rlhf.learners.regret import RegretLearner
 from rlhf.learners.reward import RewardLearner
 from rlhf.models import (
     ExactRegret,
     LinearScore,
-    PairBatch,
     PreferenceData,
     PreferenceModel,
     ScoreModel,
@@ -24,15 +25,33 @@ from rlhf.models import (
 )
 from rlhf.models.regret import TransitionFormat
 from rlhf.planning import DEFAULT_GAMMA
-from rlhf.successor_features import PolicySet
 from rlhf.types import MDPArrays, TabularMDP
 
-__all__ = ["DEFAULT_WARM_START_ROUNDS", "WARM_STARTS", "ExactRegretLearner", "WarmStart"]
+__all__ = [
+    "DEFAULT_WARM_START_ROUNDS",
+    "WARM_STARTS",
+    "WARM_START_NEWTON_STEPS",
+    "ExactRegretLearner",
+    "WarmStart",
+    "linearised_design",
+]
 
 WarmStart = Literal["none", "linearised"]
 WARM_STARTS: tuple[str, ...] = get_args(WarmStart)
 DEFAULT_WARM_START_ROUNDS = 10
 """Cap on the linearised rounds from one start (they stop earlier when the planned policy repeats)."""
+WARM_START_NEWTON_STEPS = 20
+"""Cap on the Newton steps of one linearised round's convex fit (noiseless labels can be separable:
+then the optimum is at infinite scale, and the cap bounds how far the round goes along it)."""
+
+
+def linearised_design(stats: TablePairs, advantage_basis: torch.Tensor) -> torch.Tensor:
+    """``(R, K)``: the score difference of every distinct pair per unit of each weight, for the linear
+    table ``Â = advantage_basis @ w`` (``advantage_basis (S·A, K)``): ``F[first] − F[second]`` with
+    ``F (U, K)`` the distinct segments' sums of ``advantage_basis`` rows (absorbing transitions 0)."""
+    padded = torch.cat([advantage_basis, advantage_basis.new_zeros(1, advantage_basis.shape[1])])
+    seg = padded[stats.segments].sum(dim=1)
+    return torch.index_select(seg, 0, stats.first) - torch.index_select(seg, 0, stats.second)
 
 
 class ExactRegretLearner(RewardLearner[ExactRegret]):
@@ -111,6 +130,7 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
         self.warm_start_rounds = int(warm_start_rounds)
         self.warm_start_loss_: float | None = None
         self.warm_start_source_: str | None = None
+        self._reduced: tuple[PreferenceData, TrainingData] | None = None
 
     @classmethod
     def training_defaults(cls, score: ScoreModel | None = None) -> TrainingDefaults:
@@ -135,65 +155,82 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
         n_steps: int | None = None,
         log_interval: int | None = None,
     ) -> PreferenceLearner[ExactRegret]:
-        """Warm-start w (``warm_start``, see the class), then fit as :meth:`PreferenceLearner.learn`."""
-        if self.warm_start == "linearised":
-            self._linearised_warm_start(dataset)
-        return super().learn(dataset, callback, n_steps, log_interval)
+        """Warm-start w (``warm_start``, see the class), then fit as :meth:`PreferenceLearner.learn`.
+
+        The dataset is reduced to its statistics once, for the warm start and the fit."""
+        data = self._data(dataset, fit=True)
+        self._reduced = (dataset, data)
+        try:
+            if self.warm_start == "linearised":
+                stats = data if isinstance(data, TablePairs) else self._data(dataset)
+                assert isinstance(stats, TablePairs)
+                self._linearised_warm_start(dataset, stats)
+            return super().learn(dataset, callback, n_steps, log_interval)
+        finally:
+            self._reduced = None
+
+    def _data(self, dataset: PreferenceData, fit: bool = False) -> TrainingData:
+        """The reduction :meth:`learn` made of ``dataset`` while it runs, else as the base class."""
+        if fit and self._reduced is not None and self._reduced[0] is dataset:
+            return self._reduced[1]
+        return super()._data(dataset, fit)
 
     # ------------------------------------------------------------------ the linearised warm start
-    def _exact_loss(self, pairs: PairBatch, w: NDArray[np.float64]) -> tuple[float, NDArray[np.int64]]:
+    def _exact_loss(self, stats: TablePairs, w: torch.Tensor) -> tuple[float, NDArray[np.int64]]:
         """Set w; the exact training loss there and the optimal actions it planned."""
         score = self.reward_score
         assert isinstance(score, LinearScore)
         model = cast("PreferenceModel[ScoreModel]", self.model)
         with torch.no_grad():
-            score.weights.copy_(torch.as_tensor(w, dtype=score.weights.dtype))
-            loss = float(objective(model, pairs, self.weight_decay)[0])
+            score.weights.copy_(w)
+            loss = float(data_objective(model, stats, self.weight_decay)[0])
         acts = self.model.score.optimal_actions
         assert acts is not None
         return loss, acts.copy()
 
-    def _fixed_policy_fit(
-        self, dataset: PreferenceData, acts: NDArray[np.int64], w: NDArray[np.float64]
-    ) -> NDArray[np.float64]:
-        """The regret fit with V̂ = ψ^π·w for the deterministic π = ``acts`` (convex in w), from ``w``."""
-        a = self.arrays
-        pi = np.zeros((1, a.n_states, a.n_actions))
-        pi[0, np.arange(a.n_states), acts] = 1.0
-        sub = RegretLearner(
-            a, features="reward", policy_set=PolicySet(pi, gamma=self.gamma), temperature=0.0,
-            gamma=self.gamma, init_params=w, beta=self.beta, weight_decay=self.weight_decay,
-            seed=self.seed, device=self.device, num_threads=self.num_threads,
+    def _fixed_policy_fit(self, stats: TablePairs, acts: NDArray[np.int64], w: torch.Tensor) -> torch.Tensor:
+        """The regret fit with V̂ = ψ^π·w for the deterministic π = ``acts`` (convex in w), from ``w``:
+        a logistic regression on the pairs' linearised score differences (bounded Newton)."""
+        design = linearised_design(stats, self.model.score.linearised_advantage(acts))
+        fit = fit_logistic_newton(
+            design, stats.labels, w, scale=self.beta, weight_decay=self.weight_decay,
+            max_iter=WARM_START_NEWTON_STEPS,
         )  # fmt: skip
-        sub.learn(dataset)
-        return sub.weights
+        return fit.weights
 
-    def _partial_return_start(self, dataset: PreferenceData) -> NDArray[np.float64]:
+    def _partial_return_start(self, dataset: PreferenceData) -> torch.Tensor:
         pr = PartialReturnLearner(
             self.arrays, features="reward", beta=self.beta, weight_decay=self.weight_decay,
             seed=self.seed, device=self.device, num_threads=self.num_threads,
         )  # fmt: skip
         pr.learn(dataset)
-        return pr.weights
+        return torch.as_tensor(pr.weights, dtype=torch.float64, device=self.device)
 
-    def _linearised_warm_start(self, dataset: PreferenceData) -> None:
+    def _linearised_warm_start(self, dataset: PreferenceData, stats: TablePairs) -> None:
         """Leave w at the lowest-exact-loss point of the linearised rounds from both starts."""
-        pairs = self._pairs(dataset)
-        current = self.weights
+        score = self.reward_score
+        assert isinstance(score, LinearScore)
+        current = score.weights.detach().clone()
         starts = (("current", current), ("partial_return", self._partial_return_start(dataset)))
-        best: tuple[float, NDArray[np.float64], str] | None = None
-        for name, w in starts:
-            seen: set[bytes] = set()
-            for _ in range(self.warm_start_rounds + 1):
-                loss, acts = self._exact_loss(pairs, w)
-                if best is None or loss < best[0]:
-                    best = (loss, w, name)
-                if acts.tobytes() in seen or len(seen) == self.warm_start_rounds:
-                    break
-                seen.add(acts.tobytes())
-                w = self._fixed_policy_fit(dataset, acts, w)
-        assert best is not None
-        self._exact_loss(pairs, best[1])
+        best: tuple[float, torch.Tensor, str] | None = None
+        previous_threads = torch.get_num_threads()
+        if self.num_threads is not None:
+            torch.set_num_threads(self.num_threads)
+        try:
+            for name, w in starts:
+                seen: set[bytes] = set()
+                for _ in range(self.warm_start_rounds + 1):
+                    loss, acts = self._exact_loss(stats, w)
+                    if best is None or loss < best[0]:
+                        best = (loss, w, name)
+                    if acts.tobytes() in seen or len(seen) == self.warm_start_rounds:
+                        break
+                    seen.add(acts.tobytes())
+                    w = self._fixed_policy_fit(stats, acts, w)
+            assert best is not None
+            self._exact_loss(stats, best[1])
+        finally:
+            torch.set_num_threads(previous_threads)
         self.warm_start_loss_, self.warm_start_source_ = best[0], best[2]
 
     def values(self) -> NDArray[np.float64]:

@@ -327,8 +327,14 @@ class ExactRegret(RegretScore):
         )
         acts = res.actions
         self._actions = acts
+        return OptimalPolicy(acts, self.policy_basis(acts))
+
+    def policy_basis(self, actions: NDArray[np.int64]) -> torch.Tensor:
+        """What ``V^π`` of the deterministic policy ``actions (S,)`` is linear in: ψ_V^π ``(S, K)`` for a
+        linear r̂ (``V^π = ψ w``), ``M_π (S, S)`` for a tabular one (``V^π = M_π R̂_π``)."""
+        s_count, a_count = self.n_states, self.n_actions
         pi = np.zeros((1, s_count, a_count))
-        pi[0, np.arange(s_count), acts] = 1.0
+        pi[0, np.arange(s_count), actions] = 1.0
         if isinstance(self.reward, LinearScore):
             rhs = np.einsum("psa,sak->psk", pi, self.expected_features)
             basis = self.solver.solve(pi, rhs)[0]
@@ -336,7 +342,20 @@ class ExactRegret(RegretScore):
             eye = np.eye(s_count)[None].copy()
             eye[:, self.terminal_mask] = 0.0
             basis = self.solver.solve(pi, eye)[0]
-        return OptimalPolicy(acts, torch.as_tensor(basis, dtype=torch.float64, device=self.device))
+        return torch.as_tensor(basis, dtype=torch.float64, device=self.device)
+
+    def linearised_advantage(self, actions: NDArray[np.int64]) -> torch.Tensor:
+        """``(S·A, K)``: the matrix ``B_π`` with ``Â = B_π w`` when ``V̂ = V^π = ψ_V^π w`` is held at the
+        deterministic policy ``actions (S,)`` (linear r̂ only): ``B_π = φ̄ + γ P ψ − E ψ``. At the optimal
+        policy of w this is the envelope-theorem linearisation of the exact score at w."""
+        reward = self.reward
+        if not isinstance(reward, LinearScore) or reward.expected_features is None:
+            raise ValueError("linearised_advantage: needs a linear r̂ with the MDP's expected features")
+        psi = self.policy_basis(actions)
+        columns = [self.gamma * self.expected_next(psi[:, k]) for k in range(psi.shape[1])]
+        return (
+            reward.expected_features + torch.stack(columns, dim=1) - psi.repeat_interleave(self.n_actions, 0)
+        )
 
     def policy_values(self, plan: OptimalPolicy, r_flat: torch.Tensor) -> torch.Tensor:
         """``V*_r̂ (S,)`` under ``plan`` (differentiable in the reward's parameters, the envelope gradient)."""
