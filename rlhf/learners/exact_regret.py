@@ -8,10 +8,11 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from rlhf.learners._exact_step import ExactStatisticsVJP, fast_statistics
 from rlhf.learners._gradients import TrainingData
 from rlhf.learners._pair_statistics import TablePairs
 from rlhf.learners._second_order import fit_logistic_newton
-from rlhf.learners._training import data_objective
+from rlhf.learners._training import AnalyticStep, AutogradStep, data_objective
 from rlhf.learners.base import CallbackLike, Features, PreferenceLearner, TrainingDefaults
 from rlhf.learners.partial_return import PartialReturnLearner
 from rlhf.learners.reward import RewardLearner
@@ -159,6 +160,8 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
 
         The dataset is reduced to its statistics once, for the warm start and the fit."""
         data = self._data(dataset, fit=True)
+        if isinstance(data, TablePairs):
+            data = fast_statistics(data)
         self._reduced = (dataset, data)
         try:
             if self.warm_start == "linearised":
@@ -174,6 +177,31 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
         if fit and self._reduced is not None and self._reduced[0] is dataset:
             return self._reduced[1]
         return super()._data(dataset, fit)
+
+    def _make_step(
+        self, pairs: TrainingData, params: list[torch.nn.Parameter]
+    ) -> tuple[AnalyticStep | AutogradStep, torch.optim.lr_scheduler.LambdaLR | None]:
+        """The base class's step, with :class:`ExactStatisticsVJP` where it applies (a linear r̂ fitted
+        by Adam with the hand-derived gradient on statistics that gather: the same numbers, fewer passes)."""
+        score = self.model.score
+        fast = (
+            self.optimizer_name == "adam"
+            and self.gradient == "auto"
+            and isinstance(pairs, TablePairs)
+            and not pairs.uses_matrix
+            and type(score) is ExactRegret
+            and type(score.reward) is LinearScore
+        )
+        if not fast:
+            return super()._make_step(pairs, params)
+        assert isinstance(pairs, TablePairs)
+        model = cast("PreferenceModel[ScoreModel]", self.model)
+        step = AnalyticStep(
+            model, pairs, ExactStatisticsVJP(score, pairs), params, learning_rate=self.learning_rate,
+            warmup_steps=self.warmup_steps, weight_decay=self.weight_decay, fit_score=self.fit_reward,
+            fit_beta=self.fit_beta,
+        )  # fmt: skip
+        return step, None
 
     # ------------------------------------------------------------------ the linearised warm start
     def _exact_loss(self, stats: TablePairs, w: torch.Tensor) -> tuple[float, NDArray[np.int64]]:

@@ -1,0 +1,146 @@
+"""The exact regret learner's full-batch step on pair statistics, with fewer passes over the pairs.
+
+At 1M pairs a step of :class:`~rlhf.learners.ExactRegretLearner` is dominated by work over the ``R``
+distinct pairs (≈ 917k): two gathers of segment scores, the cross-entropy, the sigmoid and two
+scatter-adds; the re-planning and everything per state or segment are small. This module computes
+the same loss and gradient (to float round-off) with fewer of those passes:
+
+* :class:`ExactStatisticsLabels` — the merged labels of :class:`TablePairs` (the same numbers as
+  :class:`GroupedLabels`), whose loss shares ``e = exp(−|z|)`` with nothing recomputed and avoids the
+  composite ``binary_cross_entropy_with_logits``: with ``c`` pairs of mean label ``ȳ`` per row,
+  ``Σ c·BCE(z, ȳ) = Σ c·log(1 + e) + ½ Σ c·|z| + Σ (c/2 − c ȳ)·z`` (``relu(z) = (z + |z|)/2``);
+* :class:`ExactStatisticsVJP` — the forward of the exact score (one re-planning, the envelope
+  gradient of :mod:`rlhf.learners._gradients`) writing the pairs' score differences into a buffer
+  reused across steps.
+
+``log(1 + e)`` replaces ``log1p(e)`` (faster in torch): for ``e < 2⁻⁵³`` it returns 0 instead of
+``e``, an absolute error below 1.2e−16 per pair, i.e. float round-off of the mean loss. The tests
+compare loss and gradient with the generic path.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import torch
+
+from rlhf.learners._gradients import VJP
+from rlhf.learners._pair_statistics import GroupedLabels, TablePairs
+from rlhf.models import ExactRegret, LinearScore
+
+__all__ = ["DENSE_MAP_LIMIT", "ExactStatisticsLabels", "ExactStatisticsVJP", "fast_statistics"]
+
+DENSE_MAP_LIMIT = 1 << 20
+"""Largest dense ``γ P − E`` (entries) kept for the step; above it the model's sparse products are used."""
+
+
+@dataclass(frozen=True, eq=False)
+class ExactStatisticsLabels(GroupedLabels):
+    """:class:`GroupedLabels` with a cheaper loss (same value to round-off); see the module."""
+
+    half_minus_label: torch.Tensor = field(default_factory=lambda: torch.empty(0))
+    """``(R,)``: ``c/2 − c ȳ`` per row (``c = 1`` where :attr:`counts` is ``None``)."""
+    weighted_label: torch.Tensor = field(default_factory=lambda: torch.empty(0))
+    """``(R,)``: ``c ȳ`` per row."""
+
+    @classmethod
+    def from_labels(cls, labels: GroupedLabels) -> ExactStatisticsLabels:
+        c = labels.counts
+        cy = labels.label_means if c is None else labels.label_means * c
+        half = (0.5 if c is None else 0.5 * c) - cy
+        return cls(
+            labels.label_means,
+            labels.counts,
+            labels.preferred_first,
+            labels.preferred_second,
+            labels.pair_rows,
+            labels.n_pairs,
+            half_minus_label=half,
+            weighted_label=cy,
+        )
+
+    def _weighted_sum(self, x: torch.Tensor) -> torch.Tensor:
+        return x.sum() if self.counts is None else torch.dot(self.counts, x)
+
+    def loss(self, z: torch.Tensor) -> torch.Tensor:
+        a = torch.abs(z)
+        total = 0.5 * self._weighted_sum(a) + torch.dot(self.half_minus_label, z)
+        e = a.neg_().exp_()  # exp(−|z|) in place of |z|
+        total = total + self._weighted_sum(e.add_(1.0).log_())
+        return total / self.n_pairs
+
+    def residual(self, z: torch.Tensor) -> torch.Tensor:
+        r = torch.sigmoid(z)
+        if self.counts is not None:
+            r.mul_(self.counts)
+        return r.sub_(self.weighted_label)
+
+
+class ExactStatisticsVJP:
+    """:class:`~rlhf.learners._gradients.ScoreVJP` of an :class:`~rlhf.models.ExactRegret` with a linear
+    r̂ on :class:`TablePairs` that gather segment scores (full batch): ``d = s[first] − s[second]`` with
+    ``s`` the segments' sums of ``Â = r̂ + (γ P − E) V*`` and ``V* = ψ^{π*} w`` (envelope theorem)."""
+
+    def __init__(self, model: ExactRegret, stats: TablePairs) -> None:
+        reward = model.reward
+        if not isinstance(reward, LinearScore) or reward.expected_features is None:
+            raise ValueError("ExactStatisticsVJP: needs a linear r̂ with the MDP's expected features")
+        if stats.uses_matrix:
+            raise ValueError("ExactStatisticsVJP: for statistics that gather segment scores")
+        self.model, self.stats, self.phi = model, stats, reward.expected_features
+        self.reward = reward
+        s_count, a_count = model.n_states, model.n_actions
+        self.q: torch.Tensor | None = None
+        self.qt: torch.Tensor | None = None
+        if not model.sparse_transitions and s_count * a_count * s_count <= DENSE_MAP_LIMIT:
+            e = torch.eye(s_count, dtype=torch.float64, device=model.device).repeat_interleave(a_count, 0)
+            self.q = model.gamma * model.transition - e
+            self.qt = self.q.T.contiguous()
+        r_count = int(stats.first.shape[0])
+        self._d = torch.empty(r_count, dtype=torch.float64, device=model.device)
+        self._other = torch.empty_like(self._d)
+        self._flat_segments = stats.segments.reshape(-1)
+
+    def _advantage(self, r: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        if self.q is not None:
+            return torch.addmv(r, self.q, v)
+        m = self.model
+        return r + m.gamma * m.expected_next(v) - v.repeat_interleave(m.n_actions)
+
+    def _value_gradient(self, g_adv: torch.Tensor) -> torch.Tensor:
+        if self.qt is not None:
+            return torch.mv(self.qt, g_adv)
+        m = self.model
+        return m.gamma * m.expected_next_transpose(g_adv) - g_adv.reshape(m.n_states, m.n_actions).sum(1)
+
+    def __call__(self, rows: torch.Tensor | None) -> tuple[torch.Tensor, VJP]:
+        if rows is not None:
+            raise ValueError("pair statistics: full batch only (rows must be None)")
+        model, stats = self.model, self.stats
+        w = self.reward.weights
+        r = torch.mv(self.phi, w)
+        plan = model.replan(r)
+        adv = self._advantage(r, torch.mv(plan.basis, w))
+        s = stats.segment_scores(adv)
+        d = torch.index_select(s, 0, stats.first, out=self._d)
+        d.sub_(torch.index_select(s, 0, stats.second, out=self._other))
+        basis = plan.basis
+        width = stats.segments.shape[1]
+        n_table = stats.n_table
+
+        def vjp(g_d: torch.Tensor) -> torch.Tensor:
+            g_seg = g_d.new_zeros(stats.n_segments)
+            g_seg.index_add_(0, stats.first, g_d).index_add_(0, stats.second, g_d, alpha=-1.0)
+            g_adv = g_d.new_zeros(n_table + 1).index_add_(
+                0, self._flat_segments, g_seg.repeat_interleave(width)
+            )[:n_table]
+            return torch.addmv(self.phi.T @ g_adv, basis.T, self._value_gradient(g_adv))
+
+        return d, vjp
+
+
+def fast_statistics(stats: TablePairs) -> TablePairs:
+    """``stats`` with :class:`ExactStatisticsLabels` (the same rows, pairs and labels)."""
+    if isinstance(stats.labels, ExactStatisticsLabels):
+        return stats
+    return replace(stats, labels=ExactStatisticsLabels.from_labels(stats.labels))

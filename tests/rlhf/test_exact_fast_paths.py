@@ -1,0 +1,173 @@
+"""The exact regret learner's cheap paths (rlhf.learners.exact_regret, _exact_step, _second_order):
+the linearised design, the bounded Newton fit of a warm-start round, and the fused full-batch step —
+known answers against the generic statistics path, scipy and the exact model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.optimize as so
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from rlhf.labelers import make_synthetic_dataset
+from rlhf.learners import ExactRegretLearner, PreferenceLearner
+from rlhf.learners._exact_step import ExactStatisticsLabels, ExactStatisticsVJP, fast_statistics
+from rlhf.learners._gradients import analytic_gradient, loss_and_gradients
+from rlhf.learners._pair_statistics import GroupedLabels, TablePairs
+from rlhf.learners._second_order import fit_logistic_newton
+from rlhf.learners.exact_regret import linearised_design
+
+
+@pytest.fixture(scope="module")
+def case(mdps):
+    """Many stochastic pairs on a small MDP: R ≥ 4U, so the statistics gather segment scores."""
+    m = mdps.random_mdp(3)
+    data = make_synthetic_dataset(
+        m, 3000, np.random.default_rng(3), label_model="regret", noise="stochastic", gamma=0.99
+    )
+    return m, data
+
+
+def _learner(m, **kw):
+    return ExactRegretLearner(m, gamma=0.99, seed=0, device="cpu", **kw)
+
+
+def _stats(learner, data) -> TablePairs:
+    stats = learner._data(data, fit=True)
+    assert isinstance(stats, TablePairs)
+    return stats
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    z=st.lists(st.floats(-800, 800, allow_nan=False), min_size=1, max_size=30),
+    seed=st.integers(0, 2**16),
+    merged=st.booleans(),
+)
+def test_fast_labels_equal_grouped_labels(z, seed, merged):
+    rng = np.random.default_rng(seed)
+    n = len(z)
+    rows = np.arange(n) if not merged else np.concatenate([np.arange(n), rng.integers(0, n, size=n)])
+    labels = rng.choice([0.0, 0.5, 1.0, 0.3], size=rows.size)
+    base = GroupedLabels.from_rows(rows, labels, "cpu")
+    fast = ExactStatisticsLabels.from_labels(base)
+    zt = torch.tensor(z, dtype=torch.float64)
+    want = float(base.loss(zt))
+    assert float(fast.loss(zt)) == pytest.approx(want, rel=1e-12, abs=1e-15 * (1 + float(zt.abs().max())))
+    torch.testing.assert_close(fast.residual(zt), base.residual(zt), rtol=1e-12, atol=1e-15)
+    assert fast.accuracy(zt) == base.accuracy(zt) or np.isnan(base.accuracy(zt))
+    torch.testing.assert_close(fast.per_pair(zt), base.per_pair(zt))
+
+
+def test_fast_step_equals_the_generic_statistics_step(case):
+    m, data = case
+    learner = _learner(m, warm_start="none", init_params=np.random.default_rng(0).normal(size=4))
+    stats = _stats(learner, data)
+    assert not stats.uses_matrix
+    fast = fast_statistics(stats)
+    generic = analytic_gradient(learner.model.score, stats)
+    assert generic is not None
+    kw = dict(beta=None, weight_decay=0.01, fit_score=True, fit_beta=True)
+    with torch.no_grad():
+        la, za, ga = loss_and_gradients(learner.model, generic, stats.labels, None, **kw)
+        lb, zb, gb = loss_and_gradients(
+            learner.model, ExactStatisticsVJP(learner.model.score, fast), fast.labels, None, **kw
+        )
+    assert float(lb) == pytest.approx(float(la), rel=1e-13)
+    torch.testing.assert_close(zb, za, rtol=1e-13, atol=1e-13)
+    for x, y in zip(gb, ga):
+        torch.testing.assert_close(x, y, rtol=1e-11, atol=1e-13)
+
+
+class _GenericStep(ExactRegretLearner):
+    """The learner with the base class's step (the generic statistics path) for comparison."""
+
+    def _make_step(self, pairs, params):  # type: ignore[no-untyped-def]
+        return PreferenceLearner._make_step(self, pairs, params)
+
+
+def test_fit_with_the_fast_step_ends_where_the_generic_step_ends(case):
+    m, data = case
+    kw = dict(gamma=0.99, seed=0, device="cpu", warm_start="none", n_steps=150)
+    fast = ExactRegretLearner(m, **kw).learn(data)
+    generic = _GenericStep(m, **kw).learn(data)
+    assert fast.final_loss_ == pytest.approx(generic.final_loss_, rel=1e-9)
+    np.testing.assert_allclose(fast.weights, generic.weights, rtol=1e-7, atol=1e-9)
+
+
+def test_linearised_design_is_the_exact_score_difference_at_its_policy(case):
+    m, data = case
+    learner = _learner(m, warm_start="none")
+    stats = _stats(learner, data)
+    score = learner.model.score
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        w = torch.tensor(rng.normal(size=4), dtype=torch.float64)
+        with torch.no_grad():
+            score.reward.weights.copy_(w)
+            exact = stats.differences(score.flat_score_table())  # re-plans at w
+        design = linearised_design(stats, score.linearised_advantage(score.optimal_actions))
+        torch.testing.assert_close(design @ w, exact, rtol=1e-10, atol=1e-10)
+
+
+def _objective(design, labels, w, wd):
+    z = torch.mv(design, torch.as_tensor(w, dtype=torch.float64))
+    return float(labels.loss(z)) + 0.5 * wd * float(np.dot(w, w))
+
+
+def test_newton_reaches_the_optimum_scipy_finds_on_noisy_labels(case):
+    m, data = case
+    learner = _learner(m, warm_start="none")
+    stats = _stats(learner, data)
+    score = learner.model.score
+    with torch.no_grad():
+        stats.differences(score.flat_score_table())
+    design = linearised_design(stats, score.linearised_advantage(score.optimal_actions))
+    w0 = torch.zeros(4, dtype=torch.float64)
+    fit = fit_logistic_newton(design, stats.labels, w0, scale=1.0, weight_decay=0.0, max_iter=50)
+    assert fit.converged and fit.n_iter < 50
+
+    def fun(w):
+        z = design @ torch.as_tensor(w)
+        g = design.T @ stats.labels.residual(z) / stats.labels.n_pairs
+        return float(stats.labels.loss(z)), g.numpy()
+
+    ref = so.minimize(fun, np.zeros(4), jac=True, method="BFGS", options={"gtol": 1e-10, "maxiter": 1000})
+    assert fit.loss == pytest.approx(ref.fun, abs=1e-10)
+    np.testing.assert_allclose(fit.weights.numpy(), ref.x, rtol=1e-5, atol=1e-6)
+
+
+def test_newton_stays_finite_and_bounded_on_separable_labels():
+    rng = np.random.default_rng(0)
+    design = torch.tensor(rng.normal(size=(200, 3)), dtype=torch.float64)
+    w_true = np.array([1.0, -2.0, 0.5])
+    labels = (design.numpy() @ w_true > 0).astype(np.float64)  # separable: the optimum is at infinity
+    targets = GroupedLabels.from_rows(np.arange(200), labels, "cpu")
+    w0 = torch.zeros(3, dtype=torch.float64)
+    start = _objective(design, targets, w0.numpy(), 0.0)
+    losses = []
+    for cap in (1, 5, 20):
+        fit = fit_logistic_newton(design, targets, w0, scale=1.0, weight_decay=0.0, max_iter=cap)
+        assert torch.isfinite(fit.weights).all() and np.isfinite(fit.loss)
+        assert not fit.converged and fit.n_iter <= cap
+        assert fit.loss < start
+        assert fit.loss == pytest.approx(_objective(design, targets, fit.weights.numpy(), 0.0), rel=1e-12)
+        losses.append(fit.loss)
+    assert losses[0] > losses[1] > losses[2]  # each accepted step lowers the loss
+    direction = fit.weights.numpy() / np.linalg.norm(fit.weights.numpy())
+    assert direction @ (w_true / np.linalg.norm(w_true)) > 0.9  # along a separating direction
+
+
+def test_warm_start_fixed_point_is_a_stationary_point_of_the_exact_loss(case):
+    m, data = case
+    learner = _learner(m, n_steps=1)
+    learner.learn(data)
+    assert learner.warm_start_loss_ is not None
+    fixed = _learner(m, warm_start="none", init_params=learner.weights)
+    # With noisy labels every round converges; where the planned policy repeats, the exact loss is
+    # the round's convex loss near w, so its gradient there vanishes.
+    loss, (grad,) = fixed.gradients(data, method="analytic")
+    assert loss == pytest.approx(learner.warm_start_loss_, rel=1e-9) or loss < learner.warm_start_loss_
+    assert np.abs(grad).max() < 1e-6
