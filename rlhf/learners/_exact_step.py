@@ -6,16 +6,17 @@ scatter-adds; the re-planning and everything per state or segment are small. Thi
 the same loss and gradient (to float round-off) with fewer of those passes:
 
 * :class:`ExactStatisticsLabels` — the merged labels of :class:`TablePairs` (the same numbers as
-  :class:`GroupedLabels`), whose loss shares ``e = exp(−|z|)`` with nothing recomputed and avoids the
-  composite ``binary_cross_entropy_with_logits``: with ``c`` pairs of mean label ``ȳ`` per row,
-  ``Σ c·BCE(z, ȳ) = Σ c·log(1 + e) + ½ Σ c·|z| + Σ (c/2 − c ȳ)·z`` (``relu(z) = (z + |z|)/2``);
+  :class:`GroupedLabels`), whose loss and residual share one ``σ(z)`` and avoid the composite
+  ``binary_cross_entropy_with_logits``: with ``c`` pairs of mean label ``ȳ`` per row,
+  ``Σ c·BCE(z, ȳ) = Σ c·log(1 + e^{−|z|}) + ½ Σ c·|z| + Σ (c/2 − c ȳ)·z`` (``relu(z) = (z + |z|)/2``)
+  and ``log(1 + e^{−|z|}) = −log max(σ(z), 1 − σ(z))``;
 * :class:`ExactStatisticsVJP` — the forward of the exact score (one re-planning, the envelope
   gradient of :mod:`rlhf.learners._gradients`) writing the pairs' score differences into a buffer
   reused across steps.
 
-``log(1 + e)`` replaces ``log1p(e)`` (faster in torch): for ``e < 2⁻⁵³`` it returns 0 instead of
-``e``, an absolute error below 1.2e−16 per pair, i.e. float round-off of the mean loss. The tests
-compare loss and gradient with the generic path.
+``−log max(σ, 1 − σ)`` has an absolute error of order 1e−16 per pair (for ``|z| > 37`` it is 0
+instead of ``e^{−|z|}``), i.e. float round-off of the mean loss. The tests compare loss and gradient
+with the generic path.
 """
 
 from __future__ import annotations
@@ -59,20 +60,29 @@ class ExactStatisticsLabels(GroupedLabels):
             weighted_label=cy,
         )
 
+    _last: dict[str, torch.Tensor] = field(default_factory=dict, init=False, repr=False)
+    """The last ``z`` given to :meth:`loss` and its ``σ(z)``, which :meth:`residual` of the same ``z``
+    reuses (a step asks for both)."""
+
     def _weighted_sum(self, x: torch.Tensor) -> torch.Tensor:
         return x.sum() if self.counts is None else torch.dot(self.counts, x)
 
+    def _sigmoid(self, z: torch.Tensor) -> torch.Tensor:
+        last = self._last
+        if last.get("z") is z:
+            return last["sigmoid"]
+        return torch.sigmoid(z)
+
     def loss(self, z: torch.Tensor) -> torch.Tensor:
-        a = torch.abs(z)
-        total = 0.5 * self._weighted_sum(a) + torch.dot(self.half_minus_label, z)
-        e = a.neg_().exp_()  # exp(−|z|) in place of |z|
-        total = total + self._weighted_sum(e.add_(1.0).log_())
-        return total / self.n_pairs
+        p = torch.sigmoid(z)
+        self._last.update(z=z, sigmoid=p)
+        total = 0.5 * self._weighted_sum(torch.abs(z)) + torch.dot(self.half_minus_label, z)
+        log_term = torch.maximum(p, torch.sub(1.0, p)).log_().neg_()  # log(1 + exp(−|z|))
+        return (total + self._weighted_sum(log_term)) / self.n_pairs
 
     def residual(self, z: torch.Tensor) -> torch.Tensor:
-        r = torch.sigmoid(z)
-        if self.counts is not None:
-            r.mul_(self.counts)
+        r = self._sigmoid(z).clone() if self.counts is None else self._sigmoid(z) * self.counts
+        self._last.clear()
         return r.sub_(self.weighted_label)
 
 

@@ -216,6 +216,34 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
         assert acts is not None
         return loss, acts.copy()
 
+    def _best_on_ray(
+        self, stats: TablePairs, w: torch.Tensor
+    ) -> tuple[float, NDArray[np.int64], torch.Tensor]:
+        """The lowest exact loss on the ray ``c · w`` (``c > 0``), its optimal actions and that point.
+
+        ``V*`` is positively homogeneous in r̂, so the policy is the same along the ray and the pairs'
+        logits are ``c · z(w)``: the exact loss along it is a convex function of ``c`` alone, minimised
+        here by the same bounded Newton fit (one weight; separable logits let ``c`` grow by at most
+        :data:`WARM_START_NEWTON_STEPS` steps)."""
+        score = self.reward_score
+        assert isinstance(score, LinearScore)
+        model = cast("PreferenceModel[ScoreModel]", self.model)
+        with torch.no_grad():
+            score.weights.copy_(w)
+            loss_t, logits = data_objective(model, stats, self.weight_decay)
+        acts = self.model.score.optimal_actions
+        assert acts is not None
+        loss = float(loss_t)
+        one = torch.ones(1, dtype=torch.float64, device=w.device)
+        fit = fit_logistic_newton(
+            logits[:, None], stats.labels, one, scale=1.0, weight_decay=self.weight_decay * float(w @ w),
+            max_iter=WARM_START_NEWTON_STEPS,
+        )  # fmt: skip
+        c = float(fit.weights[0])
+        if not (c > 0 and fit.loss < loss):
+            return loss, acts.copy(), w
+        return fit.loss, acts.copy(), w * c
+
     def _fixed_policy_fit(self, stats: TablePairs, acts: NDArray[np.int64], w: torch.Tensor) -> torch.Tensor:
         """The regret fit with V̂ = ψ^π·w for the deterministic π = ``acts`` (convex in w), from ``w``:
         a logistic regression on the pairs' linearised score differences (bounded Newton)."""
@@ -248,7 +276,7 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
             for name, w in starts:
                 seen: set[bytes] = set()
                 for _ in range(self.warm_start_rounds + 1):
-                    loss, acts = self._exact_loss(stats, w)
+                    loss, acts, w = self._best_on_ray(stats, w)
                     if best is None or loss < best[0]:
                         best = (loss, w, name)
                     if acts.tobytes() in seen or len(seen) == self.warm_start_rounds:
