@@ -41,9 +41,11 @@ WarmStart = Literal["none", "linearised"]
 WARM_STARTS: tuple[str, ...] = get_args(WarmStart)
 DEFAULT_WARM_START_ROUNDS = 10
 """Cap on the linearised rounds from one start (they stop earlier when the planned policy repeats)."""
-WARM_START_NEWTON_STEPS = 20
-"""Cap on the Newton steps of one linearised round's convex fit (noiseless labels can be separable:
-then the optimum is at infinite scale, and the cap bounds how far the round goes along it)."""
+WARM_START_NEWTON_STEPS = 3
+"""Cap on the Newton steps of one linearised round's convex fit and of each scale fit along a ray
+(noiseless labels can be separable: then the optimum is at infinite scale, and the cap bounds how far a
+round goes along it). Chosen on generated boards 1000–1019 (300 and 3000 noiseless pairs): 3 steps
+gave the lowest scaled return 1.000 over the 40 cells (20 steps: 0.964; the Adam rounds before: 0.996)."""
 
 
 def linearised_design(stats: TablePairs, advantage_basis: torch.Tensor) -> torch.Tensor:
