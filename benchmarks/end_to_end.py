@@ -21,8 +21,8 @@ Units:
   The labels and statistics are sparse (``rlhf.labelers.TransitionReward``): the dense ``(S, A, S, K)``
   features would take ≈ 19 GB.
 * ``million``: 1M stochastic labels on MDP_100, each fit in a fresh process: P_Σr and SF regret
-  (``optimizer="quasi_newton"``), exact regret (the default Adam, 500 steps; also with 2 torch threads
-  and quasi-Newton). Each row: ``learn()`` wall and CPU time (``time.process_time``), the process's peak
+  (``optimizer="quasi_newton"``), exact regret (the default: its linearised warm start, then Adam, 500
+  steps; also with 2 torch threads, without the warm start, and quasi-Newton). Each row: ``learn()`` wall and CPU time (``time.process_time``), the process's peak
   RSS after the dataset was made and after the fit, the final loss and the scaled return of r̂'s
   policy. ``--million-rows`` picks rows.
 
@@ -175,6 +175,7 @@ MILLION_ROWS: dict[str, tuple[str, dict[str, Any]]] = {
     "exact": ("1M exact regret (Adam, 500 steps)", {}),
     "exact_2t": ("1M exact regret (Adam, 500, 2 threads)", {"num_threads": 2}),
     "exact_qn": ("1M exact regret (quasi-Newton)", {"optimizer": "quasi_newton", "n_steps": 200}),
+    "exact_none": ("1M exact regret (Adam, no warm start)", {"warm_start": "none"}),
 }
 
 

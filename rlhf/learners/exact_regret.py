@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 
 from rlhf.learners._exact_step import ExactStatisticsVJP, fast_statistics
 from rlhf.learners._gradients import TrainingData
-from rlhf.learners._pair_statistics import TablePairs
+from rlhf.learners._pair_statistics import TablePairs, supports_statistics
 from rlhf.learners._second_order import fit_logistic_newton
 from rlhf.learners._training import AnalyticStep, AutogradStep, data_objective
 from rlhf.learners.base import CallbackLike, Features, PreferenceLearner, TrainingDefaults
@@ -74,14 +74,18 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
     loops (docs/reproduction.md, Fig. 7). Before each :meth:`learn`, from each of two starts — the
     current w (zeros, ``init_params`` or the previous fit) and the partial-return fit of the same pairs
     (:class:`~rlhf.learners.PartialReturnLearner`, a convex problem) — it alternates: plan the optimal
-    policy π_k of r̂_{w_k} exactly, then fit w_{k+1} with V̂ = V^{π_k} = ψ^{π_k}·w held linear (the
-    successor-feature model with Π = {π_k}: convex in w; the learner's default Adam fit, 500 steps, with
-    best-loss selection, started at w_k, which also keeps each round local), until π_k repeats or after
-    ``warm_start_rounds`` rounds. V^{π_k}·w is the envelope-theorem linearisation of
-    V*_w at w_k, so a fixed point is a stationary point of the exact loss. The iterate (or start) with
-    the lowest exact training loss is where the Adam fit begins (its loss: ``warm_start_loss_``).
-    ``"none"`` fits from the current w as before. The default was chosen on generated boards with
-    seeds 1000–1019, disjoint from every reported experiment (docs/reproduction.md, Fig. 7).
+    policy π_k of r̂_{w_k} exactly, then fit w_{k+1} with V̂ = V^{π_k} = ψ^{π_k}·w held linear (a
+    logistic regression in w on the pairs' linearised score differences, :func:`linearised_design`:
+    at most :data:`WARM_START_NEWTON_STEPS` damped Newton steps from w_k, which keeps each round local
+    where noiseless labels are separable), until π_k repeats or after ``warm_start_rounds`` rounds.
+    Every start and round's result is first moved to the lowest exact loss on its ray c·w (V* is
+    positively homogeneous, so the loss along the ray is convex in c). V^{π_k}·w is the
+    envelope-theorem linearisation of V*_w at w_k, so a converged fixed point is a stationary point of
+    the exact loss. The point with the lowest exact training loss is where the Adam fit begins (its
+    loss: ``warm_start_loss_``). The dataset is reduced to its pair statistics once per :meth:`learn`
+    for the rounds and the fit. ``"none"`` fits from the current w as before. The defaults were chosen
+    on generated boards with seeds 1000–1019, disjoint from every reported experiment
+    (docs/models.md, "Exact regret").
 
     Args:
         mdp: any :class:`~rlhf.types.TabularMDP`.
@@ -92,7 +96,8 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
         init_std: standard deviation of random initial parameters (seeded); 0 = zeros.
         init_params: initial ``w (K,)`` or table ``(S, A)``.
         warm_start: ``"linearised"`` or ``"none"`` (see above); ``None``: ``"linearised"`` for a linear
-            r̂ whose parameters are fitted, else ``"none"``.
+            r̂ whose parameters are fitted (in the package's own :class:`~rlhf.models.ExactRegret`, whose
+            pair statistics the rounds use), else ``"none"``.
         warm_start_rounds: cap on the linearised rounds from each start.
         **kwargs: see :class:`~rlhf.learners.base.PreferenceLearner`.
     """
@@ -126,9 +131,13 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
             reward = self._build_reward_score(features, init_params, init_std)
             model = ExactRegret(reward, self.arrays, gamma, transition_format)
         self._set_model(model)
-        linear = isinstance(self.model.score.reward, LinearScore) and self.fit_reward
+        score = self.model.score
+        linear = isinstance(score.reward, LinearScore) and self.fit_reward and supports_statistics(score)
         if warm_start == "linearised" and not linear:
-            raise ValueError("warm_start='linearised' needs a linear r̂ (features='reward') that is fitted")
+            raise ValueError(
+                "warm_start='linearised' needs a linear r̂ (features='reward') that is fitted, in the "
+                "package's ExactRegret (its rounds run on the pair statistics)"
+            )
         self.warm_start: WarmStart = warm_start or ("linearised" if linear else "none")
         self.warm_start_rounds = int(warm_start_rounds)
         self.warm_start_loss_: float | None = None
