@@ -154,11 +154,15 @@ def _resolve(args: Args) -> tuple[list[dict[str, Any]], list[dict[str, Any]], Pa
         )
         for c in shaping_cells(settings, specs)
     ]
+    # what the cells use: another protocol replaces the Q-learning budget and the Â* dataset size
+    q_cell = next((c["qlearning"] for c in cells if "qlearning" in c), None)
+    adv_size = next((c["advantage"]["size"] for c in cells if c.get("advantage") is not None), size)
     resolved = {
         "n_mdps": len(specs),
-        "total_timesteps": total,
-        "eval_freq": eval_freq,
-        "size": size,
+        "total_timesteps": total if q_cell is None else None,
+        "eval_freq": eval_freq if q_cell is None else None,
+        "qlearning": q_cell,
+        "size": adv_size,
         "advantage_n_steps": n_steps,
         "rewards": list(settings.rewards),
         "protocol": args.protocol,

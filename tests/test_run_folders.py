@@ -325,6 +325,12 @@ def test_quick_keeps_explicit_flags() -> None:
     assert config["resolved"]["size"] == 50
     _, cells, _, config = shaping._resolve(shaping.Args(quick=True))
     assert {(c["total_timesteps"], c["eval_freq"]) for c in cells} == {(4000, 200)}
+    assert config["resolved"]["qlearning"] is None
+    # the authors' protocol: config.json records what its cells use (Â* from 100 000 pairs, episodes)
+    _, cells, _, config = shaping._resolve(shaping.Args(n_mdps=1, protocol="authors"))
+    assert {c["advantage"]["size"] for c in cells if c.get("advantage")} == {100_000}
+    assert config["resolved"]["size"] == 100_000 and config["resolved"]["total_timesteps"] is None
+    assert config["resolved"]["qlearning"]["budget_unit"] == "episodes"
 
 
 @pytest.mark.skipif(not HUMAN.is_dir(), reason=f"needs the human data in {HUMAN}")
