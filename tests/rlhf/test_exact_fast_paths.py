@@ -12,12 +12,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rlhf.labelers import make_synthetic_dataset
-from rlhf.learners import ExactRegretLearner, PreferenceLearner
+from rlhf.learners import ExactRegretLearner, PreferenceLearner, RegretLearner
 from rlhf.learners._exact_step import ExactStatisticsLabels, ExactStatisticsVJP, fast_statistics
 from rlhf.learners._gradients import analytic_gradient, loss_and_gradients
 from rlhf.learners._pair_statistics import GroupedLabels, TablePairs
 from rlhf.learners._second_order import fit_logistic_newton
 from rlhf.learners.exact_regret import linearised_design
+from rlhf.successor_features import PolicySet
 
 
 @pytest.fixture(scope="module")
@@ -171,3 +172,49 @@ def test_warm_start_fixed_point_is_a_stationary_point_of_the_exact_loss(case):
     loss, (grad,) = fixed.gradients(data, method="analytic")
     assert loss == pytest.approx(learner.warm_start_loss_, rel=1e-9) or loss < learner.warm_start_loss_
     assert np.abs(grad).max() < 1e-6
+
+
+def test_a_round_solves_the_successor_feature_model_with_the_planned_policy(case):
+    """The round's convex problem is the SF regret model with Π = {π_k} and T = 0 (what the rounds fitted
+    with 500 Adam steps before): its bounded Newton fit reaches the optimum quasi-Newton finds there."""
+    m, data = case
+    learner = _learner(m, warm_start="none", init_params=np.array([0.5, -0.3, 0.2, 0.1]))
+    stats = _stats(learner, data)
+    score = learner.model.score
+    with torch.no_grad():
+        stats.differences(score.flat_score_table())
+    acts = score.optimal_actions
+    design = linearised_design(stats, score.linearised_advantage(acts))
+    w0 = score.reward.weights.detach().clone()
+    fit = fit_logistic_newton(design, stats.labels, w0, scale=1.0, weight_decay=0.0, max_iter=50)
+    assert fit.converged
+    a = learner.arrays
+    pi = np.zeros((1, a.n_states, a.n_actions))
+    pi[0, np.arange(a.n_states), acts] = 1.0
+    sf = RegretLearner(
+        m, policy_set=PolicySet(pi, gamma=0.99), temperature=0.0, gamma=0.99, init_params=w0.numpy(),
+        optimizer="quasi_newton", n_steps=500, device="cpu",
+    )  # fmt: skip
+    sf.learn(data)
+    assert fit.loss == pytest.approx(sf.final_loss_, abs=1e-9)
+    np.testing.assert_allclose(fit.weights.numpy(), sf.weights, rtol=1e-4, atol=1e-5)
+
+
+def test_learn_reduces_the_dataset_once(case, monkeypatch):
+    import rlhf.learners.base as base
+
+    m, data = case
+    calls = []
+    real = base.training_data
+
+    def counting(score, *args, **kwargs):
+        out = real(score, *args, **kwargs)
+        if isinstance(out, TablePairs):  # the partial-return start reduces to ΔΦ rows, apart
+            calls.append(type(score).__name__)
+        return out
+
+    monkeypatch.setattr(base, "training_data", counting)
+    learner = _learner(m, n_steps=5, warm_start_rounds=3)
+    learner.learn(data)
+    assert learner.warm_start_loss_ is not None
+    assert calls == ["ExactRegret"]  # one reduction for the warm start's rounds, exact losses and the fit
