@@ -12,7 +12,11 @@ the same loss and gradient (to float round-off) with fewer of those passes:
   and ``log(1 + e^{−|z|}) = −log max(σ(z), 1 − σ(z))``;
 * :class:`ExactStatisticsVJP` — the forward of the exact score (one re-planning, the envelope
   gradient of :mod:`rlhf.learners._gradients`) writing the pairs' score differences into a buffer
-  reused across steps.
+  reused across steps, and its transpose by two ``scatter_add_`` (int64 indices) into separate sums;
+* :func:`fast_statistics` — the rows in an interleaved order (:func:`interleaved_order`): the
+  statistics list pairs sorted by first segment, and a scatter-add into runs of one destination is a
+  chain of dependent additions (≈ 3.8 ms for 917k rows, against ≈ 1 ms in an order whose consecutive
+  rows have different destinations). Only the summation order changes (round-off).
 
 ``−log max(σ, 1 − σ)`` has an absolute error of order 1e−16 per pair (for ``|z| > 37`` it is 0
 instead of ``e^{−|z|}``), i.e. float round-off of the mean loss. The tests compare loss and gradient
@@ -29,10 +33,20 @@ from rlhf.learners._gradients import VJP
 from rlhf.learners._pair_statistics import GroupedLabels, TablePairs
 from rlhf.models import ExactRegret, LinearScore
 
-__all__ = ["DENSE_MAP_LIMIT", "ExactStatisticsLabels", "ExactStatisticsVJP", "fast_statistics"]
+__all__ = [
+    "DENSE_MAP_LIMIT",
+    "INTERLEAVE",
+    "ExactStatisticsLabels",
+    "ExactStatisticsVJP",
+    "fast_statistics",
+    "interleaved_order",
+]
 
 DENSE_MAP_LIMIT = 1 << 20
 """Largest dense ``γ P − E`` (entries) kept for the step; above it the model's sparse products are used."""
+
+INTERLEAVE = 64
+"""Rows ``i, i + R/k, i + 2R/k, …`` of the sorted statistics become consecutive (k = this): see the module."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -63,27 +77,54 @@ class ExactStatisticsLabels(GroupedLabels):
     _last: dict[str, torch.Tensor] = field(default_factory=dict, init=False, repr=False)
     """The last ``z`` given to :meth:`loss` and its ``σ(z)``, which :meth:`residual` of the same ``z``
     reuses (a step asks for both)."""
+    _buffers: dict[str, torch.Tensor] = field(default_factory=dict, init=False, repr=False)
+    """``(R,)`` work buffers reused across steps (``σ(z)``, a temporary, the residual)."""
+
+    def _buffer(self, name: str, like: torch.Tensor) -> torch.Tensor:
+        buf = self._buffers.get(name)
+        if buf is None or buf.shape != like.shape or buf.dtype != like.dtype or buf.device != like.device:
+            buf = self._buffers[name] = torch.empty_like(like)
+        return buf
 
     def _weighted_sum(self, x: torch.Tensor) -> torch.Tensor:
         return x.sum() if self.counts is None else torch.dot(self.counts, x)
 
-    def _sigmoid(self, z: torch.Tensor) -> torch.Tensor:
-        last = self._last
-        if last.get("z") is z:
-            return last["sigmoid"]
-        return torch.sigmoid(z)
-
     def loss(self, z: torch.Tensor) -> torch.Tensor:
-        p = torch.sigmoid(z)
+        if z.requires_grad:  # autograd: the buffers below are written in place
+            return super().loss(z)
+        p = torch.sigmoid(z, out=self._buffer("sigmoid", z))
         self._last.update(z=z, sigmoid=p)
-        total = 0.5 * self._weighted_sum(torch.abs(z)) + torch.dot(self.half_minus_label, z)
-        log_term = torch.maximum(p, torch.sub(1.0, p)).log_().neg_()  # log(1 + exp(−|z|))
-        return (total + self._weighted_sum(log_term)) / self.n_pairs
+        t = torch.abs(z, out=self._buffer("temp", z))
+        total = 0.5 * self._weighted_sum(t) + torch.dot(self.half_minus_label, z)
+        torch.sub(z.new_ones(()), p, out=t)
+        log_m = torch.maximum(p, t, out=t).log_()  # −log(1 + exp(−|z|))
+        return (total - self._weighted_sum(log_m)) / self.n_pairs
 
     def residual(self, z: torch.Tensor) -> torch.Tensor:
-        r = self._sigmoid(z).clone() if self.counts is None else self._sigmoid(z) * self.counts
-        self._last.clear()
-        return r.sub_(self.weighted_label)
+        """As :class:`GroupedLabels`, in a buffer that the next call overwrites."""
+        last = self._last
+        p = last["sigmoid"] if last.get("z") is z else torch.sigmoid(z)
+        last.clear()
+        r = self._buffer("residual", z)  # a fresh tensor each call would fault in new pages
+        if self.counts is None:
+            return torch.sub(p, self.weighted_label, out=r)
+        return torch.mul(p, self.counts, out=r).sub_(self.weighted_label)
+
+    def permuted(self, order: torch.Tensor) -> ExactStatisticsLabels:
+        """The same labels with row ``i`` the old row ``order[i]`` (pairs' rows renumbered)."""
+        inverse = torch.empty_like(order)
+        inverse[order] = torch.arange(order.shape[0], device=order.device)
+        c = self.counts
+        return ExactStatisticsLabels(
+            self.label_means[order],
+            None if c is None else c[order],
+            self.preferred_first[order],
+            self.preferred_second[order],
+            inverse[self.pair_rows.long()].to(self.pair_rows.dtype),
+            self.n_pairs,
+            half_minus_label=self.half_minus_label[order],
+            weighted_label=self.weighted_label[order],
+        )
 
 
 class ExactStatisticsVJP:
@@ -109,6 +150,7 @@ class ExactStatisticsVJP:
         r_count = int(stats.first.shape[0])
         self._d = torch.empty(r_count, dtype=torch.float64, device=model.device)
         self._other = torch.empty_like(self._d)
+        self._first, self._second = stats.first.long(), stats.second.long()  # scatter_add_ needs int64
         self._flat_segments = stats.segments.reshape(-1)
 
     def _advantage(self, r: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -132,15 +174,16 @@ class ExactStatisticsVJP:
         plan = model.replan(r)
         adv = self._advantage(r, torch.mv(plan.basis, w))
         s = stats.segment_scores(adv)
-        d = torch.index_select(s, 0, stats.first, out=self._d)
-        d.sub_(torch.index_select(s, 0, stats.second, out=self._other))
+        d = torch.index_select(s, 0, self._first, out=self._d)
+        d.sub_(torch.index_select(s, 0, self._second, out=self._other))
         basis = plan.basis
         width = stats.segments.shape[1]
         n_table = stats.n_table
 
         def vjp(g_d: torch.Tensor) -> torch.Tensor:
-            g_seg = g_d.new_zeros(stats.n_segments)
-            g_seg.index_add_(0, stats.first, g_d).index_add_(0, stats.second, g_d, alpha=-1.0)
+            u = stats.n_segments
+            g_seg = g_d.new_zeros(u).scatter_add_(0, self._first, g_d)
+            g_seg.sub_(g_d.new_zeros(u).scatter_add_(0, self._second, g_d))
             g_adv = g_d.new_zeros(n_table + 1).index_add_(
                 0, self._flat_segments, g_seg.repeat_interleave(width)
             )[:n_table]
@@ -149,8 +192,20 @@ class ExactStatisticsVJP:
         return d, vjp
 
 
+def interleaved_order(n_rows: int, k: int = INTERLEAVE) -> torch.Tensor:
+    """``(n_rows,)`` int64: the permutation listing rows ``0, m, 2m, …, 1, m + 1, …`` (``m = ⌈n/k⌉``),
+    i.e. row ``i`` of the sorted order goes to ``(i mod m)·k + i // m`` — consecutive rows come from
+    ``k`` far-apart stretches (deterministic)."""
+    m = -(-n_rows // max(1, k))
+    idx = torch.arange(n_rows)
+    return torch.argsort((idx % m) * (n_rows + 1) + idx // m)
+
+
 def fast_statistics(stats: TablePairs) -> TablePairs:
-    """``stats`` with :class:`ExactStatisticsLabels` (the same rows, pairs and labels)."""
+    """``stats`` with :class:`ExactStatisticsLabels` (the same pairs and labels), its rows in
+    :func:`interleaved_order` (the loss and gradient are the same up to summation order)."""
     if isinstance(stats.labels, ExactStatisticsLabels):
         return stats
-    return replace(stats, labels=ExactStatisticsLabels.from_labels(stats.labels))
+    order = interleaved_order(int(stats.first.shape[0])).to(stats.first.device)
+    labels = ExactStatisticsLabels.from_labels(stats.labels).permuted(order)
+    return replace(stats, first=stats.first[order], second=stats.second[order], labels=labels)

@@ -13,7 +13,12 @@ from hypothesis import strategies as st
 
 from rlhf.labelers import make_synthetic_dataset
 from rlhf.learners import ExactRegretLearner, PreferenceLearner, RegretLearner
-from rlhf.learners._exact_step import ExactStatisticsLabels, ExactStatisticsVJP, fast_statistics
+from rlhf.learners._exact_step import (
+    ExactStatisticsLabels,
+    ExactStatisticsVJP,
+    fast_statistics,
+    interleaved_order,
+)
 from rlhf.learners._gradients import analytic_gradient, loss_and_gradients
 from rlhf.learners._pair_statistics import GroupedLabels, TablePairs
 from rlhf.learners._second_order import fit_logistic_newton
@@ -73,13 +78,44 @@ def test_fast_step_equals_the_generic_statistics_step(case):
     kw = dict(beta=None, weight_decay=0.01, fit_score=True, fit_beta=True)
     with torch.no_grad():
         la, za, ga = loss_and_gradients(learner.model, generic, stats.labels, None, **kw)
-        lb, zb, gb = loss_and_gradients(
-            learner.model, ExactStatisticsVJP(learner.model.score, fast), fast.labels, None, **kw
-        )
+        fast_vjp = ExactStatisticsVJP(learner.model.score, fast)
+        lb, zb, gb = loss_and_gradients(learner.model, fast_vjp, fast.labels, None, **kw)
     assert float(lb) == pytest.approx(float(la), rel=1e-13)
-    torch.testing.assert_close(zb, za, rtol=1e-13, atol=1e-13)
+    order = interleaved_order(len(stats.first))
+    torch.testing.assert_close(zb, za[order], rtol=1e-13, atol=1e-13)  # the fast rows: permuted
+    torch.testing.assert_close(fast.labels.per_pair(zb), stats.labels.per_pair(za), rtol=1e-13, atol=1e-13)
+    assert fast.labels.accuracy(zb) == stats.labels.accuracy(za)
     for x, y in zip(gb, ga):
         torch.testing.assert_close(x, y, rtol=1e-11, atol=1e-13)
+    z_before = zb.clone()
+    with torch.no_grad():  # the buffers reused by a second step give that step's numbers again
+        lc, zc, gc = loss_and_gradients(learner.model, fast_vjp, fast.labels, None, **kw)
+    assert float(lc) == float(lb)
+    assert torch.equal(zc, zb) and torch.equal(zb, z_before)
+    for x, y in zip(gc, gb):
+        torch.testing.assert_close(x, y, rtol=0, atol=0)
+
+
+@given(n=st.integers(1, 3000), k=st.integers(1, 100))
+def test_interleaved_order_is_a_permutation_of_far_apart_rows(n, k):
+    order = interleaved_order(n, k).numpy()
+    np.testing.assert_array_equal(np.sort(order), np.arange(n))
+    m = -(-n // k)  # rows 0, m, 2m, …, then 1, m + 1, …: consecutive rows m apart within a residue
+    np.testing.assert_array_equal(order, sorted(range(n), key=lambda i: (i % m, i // m)))
+
+
+def test_fast_statistics_keeps_every_pair_its_row(case):
+    m, data = case
+    stats = _stats(_learner(m, warm_start="none"), data)
+    fast = fast_statistics(stats)
+    old, new = stats.labels, fast.labels
+    pair_old, pair_new = old.pair_rows.long(), new.pair_rows.long()
+    torch.testing.assert_close(fast.first[pair_new], stats.first[pair_old])
+    torch.testing.assert_close(fast.second[pair_new], stats.second[pair_old])
+    torch.testing.assert_close(new.label_means[pair_new], old.label_means[pair_old])
+    assert old.counts is not None and new.counts is not None
+    torch.testing.assert_close(new.counts[pair_new], old.counts[pair_old])
+    assert fast_statistics(fast) is fast
 
 
 class _GenericStep(ExactRegretLearner):
