@@ -36,6 +36,7 @@ from rlhf.models import ExactRegret, LinearScore
 __all__ = [
     "DENSE_MAP_LIMIT",
     "INTERLEAVE",
+    "INTERLEAVE_MIN_ROWS",
     "ExactStatisticsLabels",
     "ExactStatisticsVJP",
     "fast_statistics",
@@ -47,6 +48,10 @@ DENSE_MAP_LIMIT = 1 << 20
 
 INTERLEAVE = 64
 """Rows ``i, i + R/k, i + 2R/k, …`` of the sorted statistics become consecutive (k = this): see the module."""
+INTERLEAVE_MIN_ROWS = 1 << 16
+"""Fewer distinct pairs keep their sorted order (the scatter-adds are short; and a fit on few pairs stays
+at the generic path's summation order, which Adam's per-coordinate scaling would amplify in a flat
+direction of the loss: a 300-pair grid fit moved by 5e−6 relative with the order changed)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -201,11 +206,16 @@ def interleaved_order(n_rows: int, k: int = INTERLEAVE) -> torch.Tensor:
     return torch.argsort((idx % m) * (n_rows + 1) + idx // m)
 
 
-def fast_statistics(stats: TablePairs) -> TablePairs:
+def fast_statistics(stats: TablePairs, min_rows: int = INTERLEAVE_MIN_ROWS) -> TablePairs:
     """``stats`` with :class:`ExactStatisticsLabels` (the same pairs and labels), its rows in
-    :func:`interleaved_order` (the loss and gradient are the same up to summation order)."""
+    :func:`interleaved_order` from ``min_rows`` rows on (the loss and gradient are the same up to
+    summation order)."""
     if isinstance(stats.labels, ExactStatisticsLabels):
         return stats
-    order = interleaved_order(int(stats.first.shape[0])).to(stats.first.device)
-    labels = ExactStatisticsLabels.from_labels(stats.labels).permuted(order)
+    labels = ExactStatisticsLabels.from_labels(stats.labels)
+    n_rows = int(stats.first.shape[0])
+    if n_rows < min_rows:
+        return replace(stats, labels=labels)
+    order = interleaved_order(n_rows).to(stats.first.device)
+    labels = labels.permuted(order)
     return replace(stats, first=stats.first[order], second=stats.second[order], labels=labels)

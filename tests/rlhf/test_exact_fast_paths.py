@@ -13,7 +13,9 @@ from hypothesis import strategies as st
 
 from rlhf.labelers import make_synthetic_dataset
 from rlhf.learners import ExactRegretLearner, PreferenceLearner, RegretLearner
+from rlhf.learners import exact_regret as exact_regret_module
 from rlhf.learners._exact_step import (
+    INTERLEAVE_MIN_ROWS,
     ExactStatisticsLabels,
     ExactStatisticsVJP,
     fast_statistics,
@@ -72,7 +74,7 @@ def test_fast_step_equals_the_generic_statistics_step(case):
     learner = _learner(m, warm_start="none", init_params=np.random.default_rng(0).normal(size=4))
     stats = _stats(learner, data)
     assert not stats.uses_matrix
-    fast = fast_statistics(stats)
+    fast = fast_statistics(stats, min_rows=0)  # interleaved
     generic = analytic_gradient(learner.model.score, stats)
     assert generic is not None
     kw = dict(beta=None, weight_decay=0.01, fit_score=True, fit_beta=True)
@@ -107,7 +109,7 @@ def test_interleaved_order_is_a_permutation_of_far_apart_rows(n, k):
 def test_fast_statistics_keeps_every_pair_its_row(case):
     m, data = case
     stats = _stats(_learner(m, warm_start="none"), data)
-    fast = fast_statistics(stats)
+    fast = fast_statistics(stats, min_rows=0)  # interleaved
     old, new = stats.labels, fast.labels
     pair_old, pair_new = old.pair_rows.long(), new.pair_rows.long()
     torch.testing.assert_close(fast.first[pair_new], stats.first[pair_old])
@@ -116,6 +118,9 @@ def test_fast_statistics_keeps_every_pair_its_row(case):
     assert old.counts is not None and new.counts is not None
     torch.testing.assert_close(new.counts[pair_new], old.counts[pair_old])
     assert fast_statistics(fast) is fast
+    kept = fast_statistics(stats)  # fewer rows than INTERLEAVE_MIN_ROWS: the sorted order
+    assert len(stats.first) < INTERLEAVE_MIN_ROWS
+    assert torch.equal(kept.first, stats.first) and torch.equal(kept.labels.pair_rows, old.pair_rows)
 
 
 class _GenericStep(ExactRegretLearner):
@@ -125,8 +130,11 @@ class _GenericStep(ExactRegretLearner):
         return PreferenceLearner._make_step(self, pairs, params)
 
 
-def test_fit_with_the_fast_step_ends_where_the_generic_step_ends(case):
+@pytest.mark.parametrize("interleaved", [False, True])
+def test_fit_with_the_fast_step_ends_where_the_generic_step_ends(case, interleaved, monkeypatch):
     m, data = case
+    if interleaved:  # the rows in the interleaved order, as for ≥ INTERLEAVE_MIN_ROWS distinct pairs
+        monkeypatch.setattr(exact_regret_module, "fast_statistics", lambda s: fast_statistics(s, min_rows=0))
     kw = dict(gamma=0.99, seed=0, device="cpu", warm_start="none", n_steps=150)
     fast = ExactRegretLearner(m, **kw).learn(data)
     generic = _GenericStep(m, **kw).learn(data)
