@@ -83,7 +83,7 @@ class ExactStatisticsLabels(GroupedLabels):
     """The last ``z`` given to :meth:`loss` and its ``σ(z)``, which :meth:`residual` of the same ``z``
     reuses (a step asks for both)."""
     _buffers: dict[str, torch.Tensor] = field(default_factory=dict, init=False, repr=False)
-    """``(R,)`` work buffers reused across steps (``σ(z)``, a temporary, the residual)."""
+    """``(R,)`` work buffers reused across steps (``σ(z)``, a temporary, the residual) and ``−c ȳ``."""
 
     def _buffer(self, name: str, like: torch.Tensor) -> torch.Tensor:
         buf = self._buffers.get(name)
@@ -113,7 +113,10 @@ class ExactStatisticsLabels(GroupedLabels):
         r = self._buffer("residual", z)  # a fresh tensor each call would fault in new pages
         if self.counts is None:
             return torch.sub(p, self.weighted_label, out=r)
-        return torch.mul(p, self.counts, out=r).sub_(self.weighted_label)
+        neg = self._buffers.get("minus_weighted_label")
+        if neg is None:
+            neg = self._buffers["minus_weighted_label"] = -self.weighted_label
+        return torch.addcmul(neg, p, self.counts, out=r)  # c·σ(z) − c ȳ in one pass
 
     def permuted(self, order: torch.Tensor) -> ExactStatisticsLabels:
         """The same labels with row ``i`` the old row ``order[i]`` (pairs' rows renumbered)."""
@@ -179,8 +182,8 @@ class ExactStatisticsVJP:
         plan = model.replan(r)
         adv = self._advantage(r, torch.mv(plan.basis, w))
         s = stats.segment_scores(adv)
-        d = torch.index_select(s, 0, self._first, out=self._d)
-        d.sub_(torch.index_select(s, 0, self._second, out=self._other))
+        d = torch.index_select(s, 0, stats.first, out=self._d)  # int32 indices: fewer bytes to read
+        d.sub_(torch.index_select(s, 0, stats.second, out=self._other))
         basis = plan.basis
         width = stats.segments.shape[1]
         n_table = stats.n_table
