@@ -15,21 +15,26 @@ import sys
 from collections.abc import Sequence
 from typing import Literal
 
+import numpy as np
 import torch
 import torch.nn.functional as F
+from numpy.typing import NDArray
 from stable_baselines3.common.logger import HumanOutputFormat, KVWriter, Logger
 from torch.optim.adam import adam as adam_update
 
 from rlhf.learners._gradients import ScoreVJP, TrainingData, analytic_gradient, loss_and_gradients
-from rlhf.learners._pair_statistics import training_targets
+from rlhf.learners._host_steps import HostAdam, HostLabels, Kernel, host_kernel
+from rlhf.learners._pair_statistics import PairStatistics, training_targets
 from rlhf.models import PairBatch, PreferenceModel, ScoreModel
 
 __all__ = [
     "AnalyticStep",
     "AutogradStep",
     "BestParameters",
+    "HostStep",
     "Minibatches",
     "OptimizerName",
+    "analytic_step",
     "data_objective",
     "make_optimizer",
     "objective",
@@ -78,12 +83,25 @@ def objective(
 
 
 def data_objective(
-    model: PreferenceModel[ScoreModel], data: TrainingData, weight_decay: float
+    model: PreferenceModel[ScoreModel], data: TrainingData, weight_decay: float, host: bool = True
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`objective` on pairs, or on their sufficient statistics through the score's hand-derived
-    forward (no autograd graph; one logit per distinct row)."""
+    forward (no autograd graph; one logit per distinct row): with ``host``, the
+    :func:`~rlhf.learners._host_steps.host_kernel` where the score has one (what :class:`HostStep` trains
+    on, so the loss and accuracy reported are those of the steps' arithmetic), else torch ops."""
     if isinstance(data, PairBatch):
         return objective(model, data, weight_decay)
+    kernel = host_kernel(model.score, data) if host else None
+    if kernel is not None:
+        beta = math.exp(float(model.scale.log_beta))
+        d = kernel()[0]
+        z = d if beta == 1.0 else d * beta
+        value = HostLabels(data.labels).evaluate(z)[0]
+        if weight_decay:
+            value += (
+                0.5 * weight_decay * sum(float((p.detach() ** 2).sum()) for p in model.score.parameters())
+            )
+        return torch.tensor(value, dtype=torch.float64), torch.from_numpy(z)
     vjp = analytic_gradient(model.score, data)
     if vjp is None:
         raise ValueError(f"{type(model.score).__name__}: no hand-derived forward for pair statistics")
@@ -124,25 +142,29 @@ class BestParameters:
     """The parameters with the lowest (full-batch) loss seen, kept on the device: no host sync per step.
 
     A step's loss is that of the parameters *before* the step; :meth:`observe` must see them then.
+    On the CPU the comparison is in Python and the copy goes through NumPy views (no torch call).
     """
 
     def __init__(self, params: Sequence[torch.nn.Parameter], enabled: bool, device: torch.device) -> None:
         self.enabled = enabled
-        self.loss = torch.tensor(math.inf, dtype=torch.float64, device=device)
+        self._loss = torch.tensor(math.inf, dtype=torch.float64, device=device)
         self.state = [p.detach().clone() for p in params] if enabled else []
         self.on_host = torch.device(device).type == "cpu"
+        self._host_state = [b.numpy() for b in self.state] if self.on_host else []
         self._best = math.inf
+
+    @property
+    def loss(self) -> torch.Tensor:
+        """The lowest loss seen (``inf`` before the first)."""
+        if self.on_host:
+            return torch.tensor(self._best, dtype=torch.float64)
+        return self._loss
 
     def observe(self, loss: torch.Tensor, params: Sequence[torch.Tensor]) -> None:
         if not self.enabled:
             return
         if self.on_host:  # reading a CPU scalar is no device sync: compare in Python, copy when better
-            value = float(loss)
-            if value < self._best:
-                self._best = value
-                self.loss.fill_(value)
-                for b, p in zip(self.state, params):
-                    b.copy_(p.detach())
+            self.observe_host(float(loss), [p.detach().numpy() for p in params])
             return
         if torch.is_grad_enabled():
             with torch.no_grad():
@@ -150,9 +172,16 @@ class BestParameters:
         else:
             self._observe(loss, params)
 
+    def observe_host(self, loss: float, arrays: Sequence[NDArray[np.float64]]) -> None:
+        """:meth:`observe` for CPU parameters given as NumPy arrays (views of their memory)."""
+        if self.enabled and loss < self._best:
+            self._best = loss
+            for b, a in zip(self._host_state, arrays):
+                np.copyto(b, a)
+
     def _observe(self, loss: torch.Tensor, params: Sequence[torch.Tensor]) -> None:
-        better = loss < self.loss
-        torch.where(better, loss, self.loss, out=self.loss)
+        better = loss < self._loss
+        torch.where(better, loss, self._loss, out=self._loss)
         for b, p in zip(self.state, params):
             torch.where(better, p, b, out=b)
 
@@ -248,6 +277,81 @@ class AnalyticStep:
                 maximize=False,
             )
         return loss, z
+
+
+class HostStep:
+    """:class:`AnalyticStep` on the host: the full-batch step of a :func:`~rlhf.learners._host_steps.host_kernel`
+    in NumPy float64 on views of the parameters' memory, Adam as :class:`~rlhf.learners._host_steps.HostAdam`.
+
+    The same loss, gradient (weight decay, fitted β), warm-up and best-loss bookkeeping as
+    :class:`AnalyticStep`; returns the loss as a float and the logits as a tensor on the same memory.
+    """
+
+    def __init__(
+        self,
+        model: PreferenceModel[ScoreModel],
+        pairs: PairStatistics,
+        kernel: Kernel,
+        params: Sequence[torch.nn.Parameter],
+        *,
+        learning_rate: float,
+        warmup_steps: int,
+        weight_decay: float,
+        fit_score: bool,
+        fit_beta: bool,
+    ) -> None:
+        self.kernel, self.labels = kernel, HostLabels(pairs.labels)
+        self.arrays: list[NDArray[np.float64]] = [p.detach().numpy() for p in params]
+        self.adam = HostAdam(self.arrays)
+        self.score_arrays = [q.detach().numpy() for q in model.score.parameters()]
+        self.log_beta = model.scale.log_beta.detach().numpy()
+        self.fixed_beta = None if fit_beta else math.exp(float(self.log_beta))
+        self.learning_rate, self.warmup_steps = learning_rate, warmup_steps
+        self.weight_decay, self.fit_score, self.fit_beta = weight_decay, fit_score, fit_beta
+        self.n = self.labels.n_pairs
+
+    def __call__(self, rows: torch.Tensor | None, best: BestParameters) -> tuple[float, torch.Tensor]:
+        if rows is not None:
+            raise ValueError("host step: full batch only (rows must be None)")
+        beta = math.exp(float(self.log_beta)) if self.fixed_beta is None else self.fixed_beta
+        d, vjp = self.kernel()
+        z = d if beta == 1.0 else d * beta
+        loss, residual = self.labels.evaluate(z)
+        wd = self.weight_decay
+        if wd:
+            loss += 0.5 * wd * sum(float((q * q).sum()) for q in self.score_arrays)
+        grads: list[NDArray[np.float64]] = []
+        if self.fit_score:
+            g = vjp(residual) * (beta / self.n)
+            grads.append(g + wd * self.score_arrays[0] if wd else g)
+        if self.fit_beta:
+            grads.append(np.asarray(float(np.dot(residual, z)) / self.n))
+        best.observe_host(loss, self.arrays)
+        self.adam.step(grads, self.learning_rate * warmup_factor(self.adam.step_count + 1, self.warmup_steps))
+        return loss, torch.from_numpy(z)
+
+
+def analytic_step(
+    model: PreferenceModel[ScoreModel],
+    pairs: TrainingData,
+    score_vjp: ScoreVJP,
+    params: Sequence[torch.nn.Parameter],
+    *,
+    host: bool,
+    learning_rate: float,
+    warmup_steps: int,
+    weight_decay: float,
+    fit_score: bool,
+    fit_beta: bool,
+) -> AnalyticStep | HostStep:
+    """The hand-derived Adam step: :class:`HostStep` where ``host`` is allowed and the score has a host
+    kernel on these statistics (CPU, float64, full batch), else :class:`AnalyticStep` (torch ops)."""
+    kernel = None if not host or isinstance(pairs, PairBatch) else host_kernel(model.score, pairs)
+    if kernel is not None and not isinstance(pairs, PairBatch) and model.scale.log_beta.device.type == "cpu":
+        return HostStep(model, pairs, kernel, params, learning_rate=learning_rate, warmup_steps=warmup_steps,
+                        weight_decay=weight_decay, fit_score=fit_score, fit_beta=fit_beta)  # fmt: skip
+    return AnalyticStep(model, pairs, score_vjp, params, learning_rate=learning_rate, warmup_steps=warmup_steps,
+                        weight_decay=weight_decay, fit_score=fit_score, fit_beta=fit_beta)  # fmt: skip
 
 
 class AutogradStep:

@@ -16,7 +16,9 @@ with soft labels (Eq. 1) through a ``torch.optim`` optimiser. SB3's conventions:
   ``seed`` (a ``torch.Generator`` and a NumPy generator; nothing is seeded globally).
 
 With Adam, models with hand-derived gradients (:mod:`rlhf.learners._gradients`) skip autograd
-(``gradient="auto"``, the default; ``"autograd"`` forces it): the same fit to float round-off.
+(``gradient="auto"``, the default: on the CPU, full batch, the low-dimensional models step in NumPy,
+:mod:`rlhf.learners._host_steps`; ``"analytic"``: the same formulas as torch ops; ``"autograd"``
+forces autograd): the same fit to float round-off.
 """
 
 from __future__ import annotations
@@ -42,8 +44,10 @@ from rlhf.learners._training import (
     AnalyticStep,
     AutogradStep,
     BestParameters,
+    HostStep,
     Minibatches,
     OptimizerName,
+    analytic_step,
     data_objective,
     make_optimizer,
     objective,
@@ -76,7 +80,7 @@ __all__ = [
 ]
 
 Features = Literal["reward", "tabular"]
-GradientMode = Literal["auto", "autograd"]
+GradientMode = Literal["auto", "analytic", "autograd"]
 ScoreT = TypeVar("ScoreT", bound=ScoreModel)
 
 LEARNER_FORMAT_VERSION = 2
@@ -117,8 +121,8 @@ class PreferenceLearner(Generic[ScoreT]):
         num_threads: torch intra-op threads while :meth:`learn` runs (restored afterwards); ``None``
             leaves torch's setting. Each step is small, so one thread is fastest and avoids the
             oversubscription slow-down when several processes share the CPU.
-        gradient: ``"auto"`` (hand-derived gradients with Adam where the model has them) or
-            ``"autograd"``.
+        gradient: ``"auto"`` (hand-derived gradients with Adam where the model has them; on the CPU in
+            NumPy for the low-dimensional models), ``"analytic"`` (the same, as torch ops) or ``"autograd"``.
     """
 
     model: PreferenceModel[ScoreT]
@@ -147,8 +151,8 @@ class PreferenceLearner(Generic[ScoreT]):
     ) -> None:
         if optimizer not in ("adam", "lbfgs", "quasi_newton"):
             raise ValueError(f"optimizer: expected 'adam', 'lbfgs' or 'quasi_newton', got {optimizer!r}")
-        if gradient not in ("auto", "autograd"):
-            raise ValueError(f"gradient: expected 'auto' or 'autograd', got {gradient!r}")
+        if gradient not in ("auto", "analytic", "autograd"):
+            raise ValueError(f"gradient: expected 'auto', 'analytic' or 'autograd', got {gradient!r}")
         if isinstance(beta, str):
             if beta != "fit":
                 raise ValueError(f"beta: expected a positive number or 'fit', got {beta!r}")
@@ -252,6 +256,11 @@ class PreferenceLearner(Generic[ScoreT]):
         """The Boltzmann scale β."""
         return float(self.model.scale().detach())
 
+    @property
+    def _host(self) -> bool | None:
+        """Whether hand-derived steps may run in NumPy (:mod:`rlhf.learners._host_steps`); ``None``: autograd."""
+        return None if self.gradient == "autograd" else self.gradient == "auto"
+
     def _trainable(self) -> list[torch.nn.Parameter]:
         return [p for p in self.model.parameters() if p.requires_grad]
 
@@ -278,7 +287,7 @@ class PreferenceLearner(Generic[ScoreT]):
     def _data(self, dataset: PreferenceData, fit: bool = False) -> TrainingData:
         """Sufficient statistics where the score reads them (for a fit: full batch, hand-derived), else pairs."""
         n = len(dataset.labels) if isinstance(dataset, PreferenceData) else 0
-        fast = self.gradient == "auto" and self.optimizer_name in ("adam", "quasi_newton")
+        fast = self._host is not None and self.optimizer_name in ("adam", "quasi_newton")
         wanted = not fit or (fast and (self.batch_size is None or self.batch_size >= n))
         return training_data(self.model.score, dataset, self.arrays, self.device, wanted)
 
@@ -332,23 +341,15 @@ class PreferenceLearner(Generic[ScoreT]):
 
     def _make_step(
         self, pairs: TrainingData, params: list[torch.nn.Parameter]
-    ) -> tuple[AnalyticStep | AutogradStep, torch.optim.lr_scheduler.LambdaLR | None]:
+    ) -> tuple[AnalyticStep | HostStep | AutogradStep, torch.optim.lr_scheduler.LambdaLR | None]:
         model = cast("PreferenceModel[ScoreModel]", self.model)
         vjp = None
-        if (self.optimizer_name == "adam" and self.gradient == "auto") or not isinstance(pairs, PairBatch):
+        if (self.optimizer_name == "adam" and self._host is not None) or not isinstance(pairs, PairBatch):
             vjp = analytic_gradient(self.model.score, pairs)
         if vjp is not None:
-            step = AnalyticStep(
-                model,
-                pairs,
-                vjp,
-                params,
-                learning_rate=self.learning_rate,
-                warmup_steps=self.warmup_steps,
-                weight_decay=self.weight_decay,
-                fit_score=self.fit_reward,
-                fit_beta=self.fit_beta,
-            )
+            step = analytic_step(model, pairs, vjp, params, host=bool(self._host),
+                                 learning_rate=self.learning_rate, warmup_steps=self.warmup_steps,
+                                 weight_decay=self.weight_decay, fit_score=self.fit_reward, fit_beta=self.fit_beta)  # fmt: skip
             return step, None
         assert isinstance(
             pairs, PairBatch
@@ -406,7 +407,7 @@ class PreferenceLearner(Generic[ScoreT]):
         """``optimizer="quasi_newton"``: one L-BFGS-B solve; ``n_updates`` counts its iterations."""
         start = time.perf_counter()
         model = cast("PreferenceModel[ScoreModel]", self.model)
-        res = fit_quasi_newton(model, pairs, params, self.gradient == "auto", max_iter=steps, weight_decay=self.weight_decay,
+        res = fit_quasi_newton(model, pairs, params, self._host is not None, max_iter=steps, weight_decay=self.weight_decay,
                                fit_score=self.fit_reward, fit_beta=self.fit_beta)  # fmt: skip
         self.num_timesteps += len(pairs) * res.n_evals
         self.n_updates += res.n_iter
@@ -414,7 +415,7 @@ class PreferenceLearner(Generic[ScoreT]):
         self.n_steps_done_, self.train_time_ = res.n_iter, time.perf_counter() - start
         targets = training_targets(pairs)
         with torch.no_grad():
-            logits = data_objective(model, pairs, self.weight_decay)[1]
+            logits = data_objective(model, pairs, self.weight_decay, bool(self._host))[1]
         self._record(res.loss, targets.accuracy(logits), self.train_time_)
         if cb is not None:
             logits = targets.per_pair(logits)
@@ -429,7 +430,7 @@ class PreferenceLearner(Generic[ScoreT]):
         if full_batch and self.select_best:
             model = cast("PreferenceModel[ScoreModel]", self.model)
             with torch.no_grad():
-                final = float(data_objective(model, pairs, self.weight_decay)[0])
+                final = float(data_objective(model, pairs, self.weight_decay, bool(self._host))[0])
             self.best_loss_ = min(float(best.loss), final)
             self.final_loss_ = best.restore_if_better(final, params)
 
@@ -455,14 +456,14 @@ class PreferenceLearner(Generic[ScoreT]):
         """Mean cross-entropy of Eq. 1 on ``dataset`` (log-sigmoid arithmetic, no clipping)."""
         model = cast("PreferenceModel[ScoreModel]", self.model)
         with torch.no_grad():
-            return float(data_objective(model, self._data(dataset), 0.0)[0])
+            return float(data_objective(model, self._data(dataset), 0.0, bool(self._host))[0])
 
     def accuracy(self, dataset: PreferenceData) -> float:
         """Fraction of non-tied labels (≠ 0.5) whose preferred segment the model prefers."""
         model = cast("PreferenceModel[ScoreModel]", self.model)
         data = self._data(dataset)
         with torch.no_grad():
-            return training_targets(data).accuracy(data_objective(model, data, 0.0)[1])
+            return training_targets(data).accuracy(data_objective(model, data, 0.0, bool(self._host))[1])
 
     def gradients(
         self, dataset: PreferenceData, method: Literal["analytic", "autograd"] = "autograd"
