@@ -43,6 +43,8 @@ HOST_MAP_LIMIT = 1 << 21
 """Largest dense ``(S·A, S)`` map ``γ P − E`` (entries) kept for the regret step; a sparse one above."""
 
 _OVERFLOW = 700.0
+_UNDERFLOW = -746.0
+"""``exp(x) = 0`` in float64 below this (−745.13…)."""
 
 
 class HostLabels:
@@ -285,6 +287,7 @@ class _SuccessorFeatures:
         self.mask: Array
         self.m: Array
         self.pol: Array
+        self.pol_by_state: Array
         if isinstance(reward, LinearScore):
             assert model.psi_v is not None and reward.expected_features is not None
             self.param = reward.weights.detach().numpy()
@@ -299,6 +302,7 @@ class _SuccessorFeatures:
             self.mask = reward.mask.detach().cpu().numpy()
             self.m = m.detach().cpu().numpy()
             self.pol = pol.detach().cpu().numpy()
+            self.pol_by_state = np.ascontiguousarray(self.pol.transpose(1, 0, 2))  # (S, P, A)
             self.n_policies = self.m.shape[0]
         self.states = np.arange(model.n_states)
 
@@ -310,8 +314,8 @@ class _SuccessorFeatures:
     def _policy_values(self, r: Array) -> Array:
         if self.linear:
             return (self.psi @ self.param).reshape(self.n_policies, -1)
-        r_pi = (self.pol * r.reshape(self.pol.shape[1:])).sum(axis=2)  # (P, S)
-        v_pi: Array = np.matmul(self.m, r_pi[:, :, None])[:, :, 0]
+        r_pi = np.matmul(self.pol_by_state, r.reshape(self.pol.shape[1:])[:, :, None])  # (S, P, 1): R̂_π(s)
+        v_pi: Array = np.matmul(self.m, r_pi[:, :, 0].T[:, :, None])[:, :, 0]
         return v_pi
 
     def __call__(self) -> tuple[Array, VJP]:
@@ -326,7 +330,9 @@ class _SuccessorFeatures:
         else:
             x = v_pi / temp
             x -= x.max(axis=0)
-            np.exp(x, out=x)
+            e = np.zeros_like(x)  # exp only where it is not 0: exp's underflow path is ≈ 4× slower
+            np.exp(x, out=e, where=x >= _UNDERFLOW)
+            x = e
             x /= x.sum(axis=0)  # softmax weights W_π(s)
             v = (x * v_pi).sum(axis=0)
             dv = x + x * (v_pi - v) * (1.0 / temp)  # ∂Ṽ(s)/∂V^π(s)
