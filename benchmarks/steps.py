@@ -15,8 +15,9 @@ Units (noiseless regret labels, γ = 0.999, each learner's defaults unless state
   with 6 linear features (1000 steps) and successor-feature regret (Π of ≤ 100 policies, 500 steps)
   at each size.
 
-Each row: ``learn()`` CPU seconds (``time.process_time``; median over the rounds) for both paths, the CPU
-time per step, the ratio, and both final losses (equal to round-off, except where Eq. 7's
+Each row: ``learn()`` CPU seconds (``time.process_time``; median over the rounds) for both paths, that
+divided by the steps (``ms/step``: the statistics' construction included, e.g. ≈ 0.1 s of the P_Σr fit at
+100k pairs), the ratio, and both final losses (equal to round-off, except where Eq. 7's
 low-temperature softmax amplifies round-off over hundreds of steps: docs/models.md).
 """
 
