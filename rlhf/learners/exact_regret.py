@@ -12,7 +12,7 @@ from rlhf.learners._exact_step import ExactStatisticsVJP, fast_statistics
 from rlhf.learners._gradients import TrainingData
 from rlhf.learners._pair_statistics import TablePairs, supports_statistics
 from rlhf.learners._second_order import fit_logistic_newton
-from rlhf.learners._training import AnalyticStep, AutogradStep, data_objective
+from rlhf.learners._training import AnalyticStep, AutogradStep, HostStep, data_objective
 from rlhf.learners.base import CallbackLike, Features, PreferenceLearner, TrainingDefaults
 from rlhf.learners.partial_return import PartialReturnLearner
 from rlhf.learners.reward import RewardLearner
@@ -191,7 +191,7 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
 
     def _make_step(
         self, pairs: TrainingData, params: list[torch.nn.Parameter]
-    ) -> tuple[AnalyticStep | AutogradStep, torch.optim.lr_scheduler.LambdaLR | None]:
+    ) -> tuple[AnalyticStep | HostStep | AutogradStep, torch.optim.lr_scheduler.LambdaLR | None]:
         """The base class's step, with :class:`ExactStatisticsVJP` where it applies (a linear r̂ fitted
         by Adam with the hand-derived gradient on statistics that gather: the same numbers, fewer passes)."""
         score = self.model.score
