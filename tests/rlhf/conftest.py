@@ -256,10 +256,23 @@ if GRID_ENV_ID not in gym.registry:
     gym.register(GRID_ENV_ID, entry_point=make_grid_env, disable_env_checker=True)
 
 
+def policy_set(mdp: Any, n_policies: int, seed: int = 0) -> Any:
+    """``generate_policy_set`` of ``mdp`` (anything ``as_tabular_mdp`` takes) for its own reward weights,
+    drawn from ``default_rng(seed)``."""
+    from rlhf.successor_features import generate_policy_set
+    from rlhf.types import as_tabular_mdp
+
+    a = as_tabular_mdp(mdp)
+    return generate_policy_set(
+        a.transition, a.expected_features, a.terminal_mask, a.reward_weights,
+        np.random.default_rng(seed), n_policies=n_policies,
+    )  # fmt: skip
+
+
 @pytest.fixture(scope="session")
 def mdps() -> SimpleNamespace:
     """The builders: ``random_mdp``, ``chain_mdp``, ``random_arrays``, ``grid_mdp``, ``TabularEnv``,
-    ``StateEnv``, ``make_grid_env`` (registered as ``GRID_ENV_ID``), ``TinyMDP``."""
+    ``StateEnv``, ``make_grid_env`` (registered as ``GRID_ENV_ID``), ``TinyMDP``, ``policy_set``."""
     return SimpleNamespace(
         TinyMDP=TinyMDP,
         random_mdp=random_mdp,
@@ -271,4 +284,5 @@ def mdps() -> SimpleNamespace:
         make_grid_env=make_grid_env,
         GRID_ENV_ID=GRID_ENV_ID,
         GRID_MOVES=GRID_MOVES,
+        policy_set=policy_set,
     )

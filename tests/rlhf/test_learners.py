@@ -28,7 +28,7 @@ from rlhf.learners import (
 from rlhf.models import ExactRegret, LinearScore, MLPScore, SuccessorFeatureRegret, TabularScore
 from rlhf.policies import GreedyAdvantagePolicy, TabularPolicy
 from rlhf.segments import Segments
-from rlhf.successor_features import PolicySet, generate_policy_set
+from rlhf.successor_features import PolicySet
 from rlhf.types import as_tabular_mdp
 
 
@@ -38,16 +38,8 @@ def mdp(mdps):
 
 
 @pytest.fixture(scope="module")
-def policy_set(mdp):
-    a = as_tabular_mdp(mdp)
-    return generate_policy_set(
-        a.transition,
-        a.expected_features,
-        a.terminal_mask,
-        a.reward_weights,
-        np.random.default_rng(0),
-        n_policies=40,
-    )
+def policy_set(mdp, mdps):
+    return mdps.policy_set(mdp, n_policies=40)
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,6 @@ from rlhf.learners import ExactRegretLearner, PartialReturnLearner, RegretLearne
 from rlhf.learners._pair_statistics import GATHER_REPEATS, feature_pairs, table_pairs
 from rlhf.models import PairBatch
 from rlhf.segments import Segments, sample_pairs
-from rlhf.successor_features import generate_policy_set
 from rlhf.types import as_tabular_mdp
 
 
@@ -141,16 +140,8 @@ def noisy_regret(noisy_mdp):
 
 
 @pytest.fixture(scope="module")
-def policy_set(noisy_mdp):
-    a = as_tabular_mdp(noisy_mdp)
-    return generate_policy_set(
-        a.transition,
-        a.expected_features,
-        a.terminal_mask,
-        a.reward_weights,
-        np.random.default_rng(0),
-        n_policies=20,
-    )
+def policy_set(noisy_mdp, mdps):
+    return mdps.policy_set(noisy_mdp, n_policies=20)
 
 
 @pytest.mark.parametrize("features", ["reward", "tabular"])

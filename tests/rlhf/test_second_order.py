@@ -11,7 +11,6 @@ from rlhf.labelers import make_synthetic_dataset
 from rlhf.learners import PartialReturnLearner, RegretLearner
 from rlhf.learners._pair_statistics import feature_pairs
 from rlhf.models import PairBatch
-from rlhf.successor_features import generate_policy_set
 from rlhf.types import as_tabular_mdp
 
 
@@ -36,16 +35,8 @@ def noisy_regret(mdp):
 
 
 @pytest.fixture(scope="module")
-def policy_set(mdp):
-    a = as_tabular_mdp(mdp)
-    return generate_policy_set(
-        a.transition,
-        a.expected_features,
-        a.terminal_mask,
-        a.reward_weights,
-        np.random.default_rng(0),
-        n_policies=20,
-    )
+def policy_set(mdp, mdps):
+    return mdps.policy_set(mdp, n_policies=20)
 
 
 @pytest.mark.parametrize("chunk", [1 << 16, 37])

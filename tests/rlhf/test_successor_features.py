@@ -39,16 +39,8 @@ def grid(mdps):
 
 
 @pytest.fixture(scope="module")
-def grid_policy_set(grid):
-    a = as_tabular_mdp(grid)
-    return generate_policy_set(
-        a.transition,
-        a.expected_features,
-        a.terminal_mask,
-        a.reward_weights,
-        np.random.default_rng(0),
-        n_policies=30,
-    )
+def grid_policy_set(grid, mdps):
+    return mdps.policy_set(grid, n_policies=30)
 
 
 @settings(max_examples=25, deadline=None)
