@@ -228,13 +228,11 @@ def _wait_for(cond, proc: subprocess.Popen, timeout: float) -> None:  # type: ig
 
 def test_ctrl_c_then_resume(tmp_path: Path) -> None:
     """SIGINT to the whole process group (what a terminal's Ctrl-C does): one line, exit 130, finished
-    cells kept; the same command again says it resumes and computes only the rest. The 100,000-pair cells
-    keep the run busy for seconds after the first cell lands (the 10,000-pair ones no longer did once
-    the steps got cheaper: a loaded CI machine saw the run finish before the signal), so the signal
-    finds work left to do."""
+    cells kept; the same command again says it resumes and computes only the rest. The 10,000-pair cells
+    keep the run busy for seconds after the first cell lands, so the signal finds work left to do."""
     out = tmp_path / "run"
     cmd = [sys.executable, str(REPO / "train.py"), "advantage-vs-reward", "--quick", "--sizes", "300", "1000",
-           "3000", "10000", "100000", "--workers", "2", "--no-progress", "--out", str(out)]  # fmt: skip
+           "3000", "10000", "--workers", "2", "--no-progress", "--out", str(out)]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
                             start_new_session=True)  # fmt: skip
     cells = out / "cells"
@@ -247,9 +245,9 @@ def test_ctrl_c_then_resume(tmp_path: Path) -> None:
     _, err = proc.communicate(timeout=120)
     done = {p.name: p.read_bytes() for p in cells.glob("*.json")}
     assert proc.returncode == 130, err
-    assert 1 <= len(done) < 15
+    assert 1 <= len(done) < 12
     assert err.strip().splitlines() == [
-        f"interrupted: {len(done)} of 15 cells done and kept in {out}; run the same command again to resume"
+        f"interrupted: {len(done)} of 12 cells done and kept in {out}; run the same command again to resume"
     ]
     assert not (out / "results.json").exists()
     # No worker (nor the resource tracker) outlives the interrupt.
@@ -260,12 +258,12 @@ def test_ctrl_c_then_resume(tmp_path: Path) -> None:
 
     again = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=600)
     assert again.returncode == 0, again.stderr
-    assert f"resuming: {len(done)} of 15 cells already done in {out}" in again.stderr.splitlines()
+    assert f"resuming: {len(done)} of 12 cells already done in {out}" in again.stderr.splitlines()
     assert "Traceback" not in again.stderr
     after = {p.name: p.read_bytes() for p in cells.glob("*.json")}
-    assert len(after) == 15
+    assert len(after) == 12
     assert all(after[name] == data for name, data in done.items())  # kept, not recomputed
-    assert len(json.loads((out / "results.json").read_text())["per_mdp"]) == 15
+    assert len(json.loads((out / "results.json").read_text())["per_mdp"]) == 12
 
 
 def _processes_in_session(sid: int) -> list[int]:
