@@ -2,9 +2,20 @@
 
 from __future__ import annotations
 
+import signal
+
 import pytest
 
 import train
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """A test session started as a background job of a script (``cmd &``) inherits SIGINT *ignored*;
+    its children inherit that, and Python installs no KeyboardInterrupt handler where SIGINT is ignored
+    at start-up, so the Ctrl-C tests (``train.py`` runs, the study server) would test the shell that
+    started pytest instead of the CLI. Restore the default handling here (in every xdist worker too)."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="module")
