@@ -9,7 +9,9 @@ the same loss and gradient (to float round-off) with fewer of those passes:
   :class:`GroupedLabels`), whose loss and residual share one ``σ(z)`` and avoid the composite
   ``binary_cross_entropy_with_logits``: with ``c`` pairs of mean label ``ȳ`` per row,
   ``Σ c·BCE(z, ȳ) = Σ c·log(1 + e^{−|z|}) + ½ Σ c·|z| + Σ (c/2 − c ȳ)·z`` (``relu(z) = (z + |z|)/2``)
-  and ``log(1 + e^{−|z|}) = −log max(σ(z), 1 − σ(z))``;
+  and ``log(1 + e^{−|z|}) = −log max(σ(z), 1 − σ(z))``, whose sum over the rows is taken as the logs
+  of products of 512 factors in ``[½, 1]`` (:func:`log_of_products`; a row of ``c`` pairs is a factor
+  ``c`` times): one ``log`` per 512 rows, where a float64 ``log`` per row was ≈ 30 % of a step;
 * :class:`ExactStatisticsVJP` — the forward of the exact score (one re-planning, the envelope
   gradient of :mod:`rlhf.learners._gradients`) writing the pairs' score differences into a buffer
   reused across steps, and its transpose by two ``scatter_add_`` (int64 indices) into separate sums;
@@ -37,10 +39,13 @@ __all__ = [
     "DENSE_MAP_LIMIT",
     "INTERLEAVE",
     "INTERLEAVE_MIN_ROWS",
+    "PRODUCT_CHUNK",
     "ExactStatisticsLabels",
     "ExactStatisticsVJP",
+    "extra_rows",
     "fast_statistics",
     "interleaved_order",
+    "log_of_products",
 ]
 
 DENSE_MAP_LIMIT = 1 << 20
@@ -62,6 +67,8 @@ class ExactStatisticsLabels(GroupedLabels):
     """``(R,)``: ``c/2 − c ȳ`` per row (``c = 1`` where :attr:`counts` is ``None``)."""
     weighted_label: torch.Tensor = field(default_factory=lambda: torch.empty(0))
     """``(R,)``: ``c ȳ`` per row."""
+    extra_rows: torch.Tensor | None = None
+    """Row ``i`` listed ``c_i − 1`` times, ascending (:func:`extra_rows`); ``None``: counts not whole."""
 
     @classmethod
     def from_labels(cls, labels: GroupedLabels) -> ExactStatisticsLabels:
@@ -77,6 +84,7 @@ class ExactStatisticsLabels(GroupedLabels):
             labels.n_pairs,
             half_minus_label=half,
             weighted_label=cy,
+            extra_rows=extra_rows(c, labels.label_means.device),
         )
 
     _last: dict[str, torch.Tensor] = field(default_factory=dict, init=False, repr=False)
@@ -85,10 +93,12 @@ class ExactStatisticsLabels(GroupedLabels):
     _buffers: dict[str, torch.Tensor] = field(default_factory=dict, init=False, repr=False)
     """``(R,)`` work buffers reused across steps (``σ(z)``, a temporary, the residual) and ``−c ȳ``."""
 
-    def _buffer(self, name: str, like: torch.Tensor) -> torch.Tensor:
+    def _buffer(self, name: str, like: torch.Tensor, dtype_of: torch.Tensor | None = None) -> torch.Tensor:
+        """A reused work tensor of ``like``'s shape (and ``dtype_of``'s dtype, default ``like``'s)."""
+        ref = like if dtype_of is None else dtype_of
         buf = self._buffers.get(name)
-        if buf is None or buf.shape != like.shape or buf.dtype != like.dtype or buf.device != like.device:
-            buf = self._buffers[name] = torch.empty_like(like)
+        if buf is None or buf.shape != like.shape or buf.dtype != ref.dtype or buf.device != ref.device:
+            buf = self._buffers[name] = torch.empty(like.shape, dtype=ref.dtype, device=ref.device)
         return buf
 
     def _weighted_sum(self, x: torch.Tensor) -> torch.Tensor:
@@ -102,8 +112,20 @@ class ExactStatisticsLabels(GroupedLabels):
         t = torch.abs(z, out=self._buffer("temp", z))
         total = 0.5 * self._weighted_sum(t) + torch.dot(self.half_minus_label, z)
         torch.sub(z.new_ones(()), p, out=t)
-        log_m = torch.maximum(p, t, out=t).log_()  # −log(1 + exp(−|z|))
-        return (total - self._weighted_sum(log_m)) / self.n_pairs
+        m = torch.maximum(p, t, out=t)  # σ(|z|) = 1 / (1 + exp(−|z|)), in [½, 1]
+        return (total - self._weighted_log_sum(m)) / self.n_pairs
+
+    def _weighted_log_sum(self, m: torch.Tensor) -> torch.Tensor:
+        """``Σ c · log m`` for ``m`` in ``[½, 1]`` as logs of products (:func:`log_of_products`): every row
+        once, then again for each of its ``c − 1`` further pairs (:attr:`extra_rows`)."""
+        extra = self.extra_rows
+        if extra is None:  # counts that are not whole numbers
+            return torch.dot(self.counts, torch.log(m)) if self.counts is not None else torch.log(m).sum()
+        total = log_of_products(m)
+        if extra.numel():
+            repeated = torch.index_select(m, 0, extra, out=self._buffer("extra", extra, m))
+            total = total + log_of_products(repeated)
+        return total
 
     def residual(self, z: torch.Tensor) -> torch.Tensor:
         """As :class:`GroupedLabels`, in a buffer that the next call overwrites."""
@@ -132,6 +154,7 @@ class ExactStatisticsLabels(GroupedLabels):
             self.n_pairs,
             half_minus_label=self.half_minus_label[order],
             weighted_label=self.weighted_label[order],
+            extra_rows=extra_rows(None if c is None else c[order], order.device),
         )
 
 
@@ -198,6 +221,34 @@ class ExactStatisticsVJP:
             return torch.addmv(self.phi.T @ g_adv, basis.T, self._value_gradient(g_adv))
 
         return d, vjp
+
+
+PRODUCT_CHUNK = 512
+"""Factors per product in :func:`log_of_products`: ``2^−512 ≈ 7e−155`` is far from float64's smallest
+normal number, so no product of factors in ``[½, 1]`` underflows."""
+
+
+def extra_rows(counts: torch.Tensor | None, device: torch.device | str) -> torch.Tensor | None:
+    """``(Σ (c − 1),)`` int64: row ``i`` repeated ``counts[i] − 1`` times, ascending (empty for ``None``:
+    one pair a row); ``None`` where a count is not a whole number ≥ 1."""
+    if counts is None:
+        return torch.empty(0, dtype=torch.int64, device=device)
+    if bool(((counts != torch.round(counts)) | (counts < 1)).any()):
+        return None
+    return torch.repeat_interleave(torch.arange(counts.shape[0], device=counts.device), (counts - 1).long())
+
+
+def log_of_products(m: torch.Tensor, chunk: int = PRODUCT_CHUNK) -> torch.Tensor:
+    """``Σ log m`` for a 1-D ``m`` with entries in ``[½, 1]``: the sum of the logs of products of ``chunk``
+    consecutive entries — one ``log`` per ``chunk`` entries instead of one each (the products are
+    exact to a relative ``chunk · 2^−53``, the same order as the round-off of summing the logs; NaN
+    propagates)."""
+    n = int(m.shape[0])
+    full = n - n % chunk
+    total = torch.prod(m[:full].view(-1, chunk), dim=1).log_().sum()
+    if full < n:
+        total = total + torch.prod(m[full:]).log()
+    return total
 
 
 def interleaved_order(n_rows: int, k: int = INTERLEAVE) -> torch.Tensor:

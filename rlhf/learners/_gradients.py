@@ -319,7 +319,7 @@ def loss_and_gradients(
     targets: Targets,
     rows: torch.Tensor | None,
     *,
-    beta: torch.Tensor | None,
+    beta: torch.Tensor | float | None,
     weight_decay: float,
     fit_score: bool,
     fit_beta: bool,
@@ -327,14 +327,15 @@ def loss_and_gradients(
     """The loss of Eq. 1 (plus ``weight_decay · ‖θ‖² / 2``), the logits and the gradients, by hand.
 
     ``targets``: the labels of the pairs (or rows) that ``score_vjp(rows)`` scores — for a minibatch
-    ``rows``, those pairs' labels. ``beta``: β when it is fixed (saves recomputing it). Gradients come in
+    ``rows``, those pairs' labels. ``beta``: β when it is fixed (saves recomputing it; the float ``1.0``
+    makes the logits ``z`` the score differences themselves, which may be a buffer the VJP reuses). Gradients come in
     the order of the trainable parameters: the score's (one tensor) if ``fit_score``, then ``log β`` if
     ``fit_beta``. Must be called under ``torch.no_grad()``.
     """
     d, vjp = score_vjp(rows)
     if beta is None:
         beta = model.scale()
-    z = beta * d
+    z = d if isinstance(beta, float) and beta == 1.0 else beta * d  # β = 1: no (R,) product a step
     n = targets.n_pairs
     loss = targets.loss(z)
     residual = targets.residual(z)  # n ∂L/∂z

@@ -45,7 +45,7 @@ from rlhf.models import (
     SuccessorFeatureRegret,
     TabularScore,
 )
-from rlhf.models.batch import check_preference_data, realised_features
+from rlhf.models.batch import check_preference_data, follows_dynamics, realised_features
 from rlhf.segments import Segments
 from rlhf.types import MDPArrays
 
@@ -303,11 +303,19 @@ def _unique_rows(rows: NDArray[np.generic]) -> tuple[NDArray[np.generic], NDArra
     return rows[first], inverse.reshape(-1).astype(np.int64)
 
 
+def _transition_index(
+    segments: Segments, n_actions: int, terminal_mask: NDArray[np.bool_], absorbing: int
+) -> NDArray[np.int64]:
+    """``(N, L)``: ``s·A + a`` of every transition in time order, ``absorbing`` from a terminal state."""
+    idx = segments.states[:, :-1] * n_actions + segments.actions
+    idx[terminal_mask[segments.states[:, :-1]]] = absorbing
+    return idx
+
+
 def _segment_index(
     segments: Segments, n_actions: int, terminal_mask: NDArray[np.bool_], absorbing: int
 ) -> NDArray[np.int64]:
-    idx = segments.states[:, :-1] * n_actions + segments.actions
-    idx[terminal_mask[segments.states[:, :-1]]] = absorbing
+    idx = _transition_index(segments, n_actions, terminal_mask, absorbing)
     idx.sort(axis=1)
     return idx
 
@@ -397,18 +405,66 @@ def _feature_sums(
     return out
 
 
-def feature_pairs(
-    dataset: PreferenceData, mdp: MDPArrays, device: torch.device | str = "cpu", chunk: int = FEATURE_CHUNK
+def _follows_dynamics(mdp: MDPArrays, segments: Segments) -> bool:
+    s = segments.states[:, :-1]
+    return follows_dynamics(mdp, s, segments.actions, segments.states[:, 1:], ~mdp.terminal_mask[s])
+
+
+def _feature_pairs_by_segments(
+    first: Segments, second: Segments, labels: NDArray[np.float64], mdp: MDPArrays, device: torch.device | str
 ) -> FeaturePairs:
-    """The :class:`FeaturePairs` of a dataset: ``ΔΦ`` summed ``chunk`` pairs at a time and merged.
+    """:func:`feature_pairs` where the realised features are the expected ones (deterministic dynamics):
+    ``Φ`` once per distinct segment (its transitions in time order, the same sums as per pair), then
+    per distinct pair of distinct ``Φ`` rows — the same rows, order and labels as the chunked path."""
+    n, n_table = len(first), mdp.n_states * mdp.n_actions
+    term = mdp.terminal_mask
+    idx = np.concatenate([
+        _transition_index(first, mdp.n_actions, term, n_table),
+        _transition_index(second, mdp.n_actions, term, n_table),
+    ])  # fmt: skip
+    segs, seg_of = _distinct_segments(idx, n_table + 1)
+    del idx
+    flat = mdp.expected_features.reshape(n_table, -1)
+    phi = np.concatenate([flat, np.zeros((1, flat.shape[1]))])
+    classes, class_of = _unique_rows(phi[segs].sum(axis=1))
+    c = classes.shape[0]
+    keys, rows = _unique_keys(class_of[seg_of[:n]] * c + class_of[seg_of[n:]], c * c)
+    d = classes[keys // c] - classes[keys % c]
+    d += 0.0  # −0.0 and 0.0 are one row
+    distinct, merged = _unique_rows(d)
+    return FeaturePairs(
+        torch.as_tensor(distinct, dtype=torch.float64, device=device),
+        GroupedLabels.from_rows(merged[rows], labels, device),
+    )
+
+
+def feature_pairs(
+    dataset: PreferenceData,
+    mdp: MDPArrays,
+    device: torch.device | str = "cpu",
+    chunk: int = FEATURE_CHUNK,
+    by_segments: bool | None = None,
+) -> FeaturePairs:
+    """The :class:`FeaturePairs` of a dataset: ``ΔΦ`` summed ``chunk`` pairs at a time and merged, or —
+    ``by_segments`` (``None``: where the MDP is deterministic and the segments follow it) — from ``Φ``
+    of the distinct segments (the same result; no per-pair float arrays).
 
     Raises:
-        TypeError, ValueError: as :meth:`rlhf.models.PairBatch.from_dataset`.
+        TypeError, ValueError: as :meth:`rlhf.models.PairBatch.from_dataset`, or ``by_segments=True``
+            where the realised features are not the expected ones.
     """
     first, second, labels = check_preference_data(dataset)
     first.check_mdp(mdp.n_states, mdp.n_actions)
     second.check_mdp(mdp.n_states, mdp.n_actions)
     n = len(first)
+    if by_segments is not False:
+        exact = _follows_dynamics(mdp, first) and _follows_dynamics(mdp, second)
+        if by_segments and not exact:
+            raise ValueError(
+                "feature_pairs: by_segments=True needs a deterministic MDP whose segments follow its dynamics"
+            )
+        if exact:
+            return _feature_pairs_by_segments(first, second, labels, mdp, device)
     parts: list[NDArray[np.float64]] = []
     local: list[NDArray[np.int64]] = []
     for lo in range(0, n, chunk):

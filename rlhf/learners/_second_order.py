@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import scipy.optimize as so
@@ -33,7 +34,16 @@ from rlhf.learners._pair_statistics import GroupedLabels, Targets, training_targ
 from rlhf.learners._training import objective
 from rlhf.models import PairBatch, PreferenceModel, ScoreModel
 
-__all__ = ["LogisticFit", "QuasiNewtonResult", "fit_logistic_newton", "fit_quasi_newton"]
+__all__ = [
+    "GRAM_CHUNK",
+    "DenseDesign",
+    "LinearDesign",
+    "LogisticFit",
+    "PairDesign",
+    "QuasiNewtonResult",
+    "fit_logistic_newton",
+    "fit_quasi_newton",
+]
 
 Closure = Callable[[], tuple[float, list[torch.Tensor]]]
 
@@ -153,6 +163,99 @@ def fit_quasi_newton(
     return QuasiNewtonResult(final, int(res.nit), int(res.nfev), bool(res.success), str(res.message))
 
 
+GRAM_CHUNK = 1 << 16
+"""Rows per block when a design's weighted Gram matrix is accumulated (bounds the temporaries)."""
+
+
+class LinearDesign(Protocol):
+    """The ``(R, K)`` design ``X`` of a logistic model (the logit of row ``i`` is ``x_i · w``), by its
+    three products; :class:`DenseDesign` holds ``X``, :class:`PairDesign` differences of segment rows."""
+
+    @property
+    def n_columns(self) -> int: ...
+
+    def mv(self, w: torch.Tensor) -> torch.Tensor:
+        """``(R,)``: ``X w``."""
+        ...
+
+    def rmv(self, r: torch.Tensor) -> torch.Tensor:
+        """``(K,)``: ``Xᵀ r``."""
+        ...
+
+    def gram(self, h: torch.Tensor) -> torch.Tensor:
+        """``(K, K)``: ``Xᵀ diag(h) X``."""
+        ...
+
+
+@dataclass(frozen=True)
+class DenseDesign:
+    """:class:`LinearDesign` of a dense ``(R, K)`` matrix."""
+
+    matrix: torch.Tensor
+
+    @property
+    def n_columns(self) -> int:
+        return int(self.matrix.shape[1])
+
+    def mv(self, w: torch.Tensor) -> torch.Tensor:
+        return torch.mv(self.matrix, w)
+
+    def rmv(self, r: torch.Tensor) -> torch.Tensor:
+        return torch.mv(self.matrix.T, r)
+
+    def gram(self, h: torch.Tensor) -> torch.Tensor:
+        x = self.matrix
+        k = x.shape[1]
+        out = x.new_zeros(k, k)
+        block = x.new_empty(min(GRAM_CHUNK, x.shape[0]), k)
+        for lo in range(0, x.shape[0], GRAM_CHUNK):
+            rows = x[lo : lo + GRAM_CHUNK]
+            weighted = torch.mul(rows, h[lo : lo + GRAM_CHUNK, None], out=block[: rows.shape[0]])
+            out.addmm_(rows.T, weighted)
+        return out
+
+
+@dataclass(frozen=True)
+class PairDesign:
+    """:class:`LinearDesign` whose row ``i`` is ``segments[first[i]] − segments[second[i]]``
+    (``segments (U, K)``): products by gathers and scatter-adds over the pairs and ``(U, K)``
+    products, without the ``(R, K)`` matrix (at 1M pairs 44 MB, rebuilt by every product's temporary)."""
+
+    segments: torch.Tensor
+    first: torch.Tensor
+    second: torch.Tensor
+
+    @property
+    def n_columns(self) -> int:
+        return int(self.segments.shape[1])
+
+    def dense(self) -> torch.Tensor:
+        """The ``(R, K)`` matrix."""
+        first = torch.index_select(self.segments, 0, self.first)
+        return first.sub_(torch.index_select(self.segments, 0, self.second))
+
+    def mv(self, w: torch.Tensor) -> torch.Tensor:
+        s = torch.mv(self.segments, w)
+        return torch.index_select(s, 0, self.first) - torch.index_select(s, 0, self.second)
+
+    def rmv(self, r: torch.Tensor) -> torch.Tensor:
+        u = self.segments.shape[0]
+        g = r.new_zeros(u).index_add_(0, self.first, r).index_add_(0, self.second, r, alpha=-1.0)
+        return torch.mv(self.segments.T, g)
+
+    def gram(self, h: torch.Tensor) -> torch.Tensor:
+        k, n = self.segments.shape[1], self.first.shape[0]
+        out = h.new_zeros(k, k)
+        size = min(GRAM_CHUNK, n)
+        rows, other, weighted = (h.new_empty(size, k) for _ in range(3))
+        for lo in range(0, n, GRAM_CHUNK):
+            m = min(GRAM_CHUNK, n - lo)
+            x = torch.index_select(self.segments, 0, self.first[lo : lo + m], out=rows[:m])
+            x.sub_(torch.index_select(self.segments, 0, self.second[lo : lo + m], out=other[:m]))
+            out.addmm_(x.T, torch.mul(x, h[lo : lo + m, None], out=weighted[:m]))
+        return out
+
+
 @dataclass(frozen=True)
 class LogisticFit:
     """What one bounded Newton fit of a logistic model did (:func:`fit_logistic_newton`)."""
@@ -169,7 +272,7 @@ class LogisticFit:
 
 
 def fit_logistic_newton(
-    design: torch.Tensor,
+    design: torch.Tensor | LinearDesign,
     targets: Targets,
     w0: torch.Tensor,
     *,
@@ -186,7 +289,8 @@ def fit_logistic_newton(
     bounds how far the fit goes along it (each step's length stays of the order of 1 / margin there).
 
     Args:
-        design: ``(R, K)`` float64: the logit of row ``i`` is ``scale · design[i] @ w``.
+        design: ``(R, K)`` float64 (or a :class:`LinearDesign`): the logit of row ``i`` is
+            ``scale · design[i] @ w``.
         targets: the labels of the rows (per pair, or merged rows with counts).
         w0: ``(K,)`` float64 start.
         scale: the Boltzmann scale β (fixed).
@@ -196,25 +300,27 @@ def fit_logistic_newton(
     """
     n = targets.n_pairs
     counts = targets.counts if isinstance(targets, GroupedLabels) else None
-    k = design.shape[1]
-    eye = torch.eye(k, dtype=design.dtype, device=design.device)
+    x: LinearDesign = DenseDesign(design) if isinstance(design, torch.Tensor) else design
+    eye = torch.eye(x.n_columns, dtype=w0.dtype, device=w0.device)
 
     def objective_at(w: torch.Tensor) -> tuple[float, torch.Tensor]:
-        z = torch.mv(design, w).mul_(scale)
+        z = x.mv(w)
+        if scale != 1.0:
+            z.mul_(scale)
         value = float(targets.loss(z)) + 0.5 * weight_decay * float(w @ w)
         return value, z
 
-    w = w0.detach().to(dtype=design.dtype).clone()
+    w = w0.detach().to(dtype=torch.float64).clone()
     loss, z = objective_at(w)
     converged = False
     steps = 0
     for _ in range(max_iter):
-        g = torch.mv(design.T, targets.residual(z)).mul_(scale / n).add_(w, alpha=weight_decay)
+        g = x.rmv(targets.residual(z)).mul_(scale / n).add_(w, alpha=weight_decay)
         p = torch.sigmoid(z)
         h = p.mul_(1.0 - p)
         if counts is not None:
             h.mul_(counts)
-        hess = (design.T @ (design * h[:, None])).mul_(scale * scale / n).add_(eye, alpha=weight_decay)
+        hess = x.gram(h).mul_(scale * scale / n).add_(eye, alpha=weight_decay)
         ridge = 1e-12 * float(torch.diagonal(hess).abs().max()) + 1e-300
         step = torch.linalg.solve(hess + ridge * eye, -g)
         decrement = -float(g @ step)

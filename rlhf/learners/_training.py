@@ -238,7 +238,9 @@ class AnalyticStep:
         self.params: list[torch.Tensor] = list(params)
         self.learning_rate, self.warmup_steps = learning_rate, warmup_steps
         self.weight_decay, self.fit_score, self.fit_beta = weight_decay, fit_score, fit_beta
-        self.fixed_beta = None if fit_beta else model.scale().detach()
+        fixed = None if fit_beta else model.scale().detach()
+        unit = fixed is not None and fixed.device.type == "cpu" and fixed.numel() == 1 and float(fixed) == 1.0
+        self.fixed_beta: torch.Tensor | float | None = 1.0 if unit else fixed
         self.exp_avgs = [torch.zeros_like(p) for p in self.params]
         self.exp_avg_sqs = [torch.zeros_like(p) for p in self.params]
         self.state_steps = [torch.zeros((), dtype=torch.float32, device=p.device) for p in self.params]

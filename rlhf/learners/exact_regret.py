@@ -11,7 +11,7 @@ from numpy.typing import NDArray
 from rlhf.learners._exact_step import ExactStatisticsVJP, fast_statistics
 from rlhf.learners._gradients import TrainingData
 from rlhf.learners._pair_statistics import TablePairs, supports_statistics
-from rlhf.learners._second_order import fit_logistic_newton
+from rlhf.learners._second_order import PairDesign, fit_logistic_newton
 from rlhf.learners._training import AnalyticStep, AutogradStep, HostStep, data_objective
 from rlhf.learners.base import CallbackLike, Features, PreferenceLearner, TrainingDefaults
 from rlhf.learners.partial_return import PartialReturnLearner
@@ -35,6 +35,7 @@ __all__ = [
     "ExactRegretLearner",
     "WarmStart",
     "linearised_design",
+    "linearised_pairs",
 ]
 
 WarmStart = Literal["none", "linearised"]
@@ -48,13 +49,17 @@ round goes along it). Chosen on generated boards 1000–1019 (300 and 3000 noise
 gave the lowest scaled return 1.000 over the 40 cells (20 steps: 0.964; the Adam rounds before: 0.996)."""
 
 
-def linearised_design(stats: TablePairs, advantage_basis: torch.Tensor) -> torch.Tensor:
-    """``(R, K)``: the score difference of every distinct pair per unit of each weight, for the linear
-    table ``Â = advantage_basis @ w`` (``advantage_basis (S·A, K)``): ``F[first] − F[second]`` with
+def linearised_pairs(stats: TablePairs, advantage_basis: torch.Tensor) -> PairDesign:
+    """The score difference of every distinct pair per unit of each weight, for the linear table
+    ``Â = advantage_basis @ w`` (``advantage_basis (S·A, K)``): rows ``F[first] − F[second]`` with
     ``F (U, K)`` the distinct segments' sums of ``advantage_basis`` rows (absorbing transitions 0)."""
     padded = torch.cat([advantage_basis, advantage_basis.new_zeros(1, advantage_basis.shape[1])])
-    seg = padded[stats.segments].sum(dim=1)
-    return torch.index_select(seg, 0, stats.first) - torch.index_select(seg, 0, stats.second)
+    return PairDesign(padded[stats.segments].sum(dim=1), stats.first, stats.second)
+
+
+def linearised_design(stats: TablePairs, advantage_basis: torch.Tensor) -> torch.Tensor:
+    """``(R, K)``: :func:`linearised_pairs` as a dense matrix."""
+    return linearised_pairs(stats, advantage_basis).dense()
 
 
 class ExactRegretLearner(RewardLearner[ExactRegret]):
@@ -75,7 +80,7 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
     current w (zeros, ``init_params`` or the previous fit) and the partial-return fit of the same pairs
     (:class:`~rlhf.learners.PartialReturnLearner`, a convex problem) — it alternates: plan the optimal
     policy π_k of r̂_{w_k} exactly, then fit w_{k+1} with V̂ = V^{π_k} = ψ^{π_k}·w held linear (a
-    logistic regression in w on the pairs' linearised score differences, :func:`linearised_design`:
+    logistic regression in w on the pairs' linearised score differences, :func:`linearised_pairs`:
     at most :data:`WARM_START_NEWTON_STEPS` damped Newton steps from w_k, which keeps each round local
     where noiseless labels are separable), until π_k repeats or after ``warm_start_rounds`` rounds.
     Every start and round's result is first moved to the lowest exact loss on its ray c·w (V* is
@@ -258,7 +263,7 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
     def _fixed_policy_fit(self, stats: TablePairs, acts: NDArray[np.int64], w: torch.Tensor) -> torch.Tensor:
         """The regret fit with V̂ = ψ^π·w for the deterministic π = ``acts`` (convex in w), from ``w``:
         a logistic regression on the pairs' linearised score differences (bounded Newton)."""
-        design = linearised_design(stats, self.model.score.linearised_advantage(acts))
+        design = linearised_pairs(stats, self.model.score.linearised_advantage(acts))
         fit = fit_logistic_newton(
             design, stats.labels, w, scale=self.beta, weight_decay=self.weight_decay,
             max_iter=WARM_START_NEWTON_STEPS,

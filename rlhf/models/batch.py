@@ -25,6 +25,7 @@ __all__ = [
     "PreferenceData",
     "SegmentBatch",
     "check_preference_data",
+    "follows_dynamics",
     "realised_features",
     "signed_pair_index",
 ]
@@ -160,14 +161,22 @@ def realised_features(
     return mdp.transition_features(s, a, s2) if phi is None else phi
 
 
+def follows_dynamics(
+    mdp: MDPArrays, s: NDArray[np.int64], a: NDArray[np.int64], s2: NDArray[np.int64], mask: NDArray[np.bool_]
+) -> bool:
+    """Whether the MDP is deterministic and every transition ``(s, a, s2)`` where ``mask`` is true goes to
+    its one successor — then the realised features ``φ(s, a, s')`` are the expected ``φ̄(s, a)``."""
+    nxt = _successors(mdp)
+    return nxt is not None and bool(np.all(nxt[s, a][mask] == s2[mask]))
+
+
 def _deterministic_features(
     mdp: MDPArrays, s: NDArray[np.int64], a: NDArray[np.int64], s2: NDArray[np.int64], mask: NDArray[np.bool_]
 ) -> NDArray[np.float64] | None:
     """Realised ``φ(s, a, s')`` as the expected ``φ̄(s, a)`` (a gather) where that is exact: on a
     deterministic MDP whose segments follow its dynamics, ``φ̄(s, a) = φ(s, a, s')`` for the one ``s'``
     (and ``φ̄ = 0`` on absorbing states, as the realised features are). None otherwise."""
-    nxt = _successors(mdp)
-    if nxt is None or not np.all(nxt[s, a][mask] == s2[mask]):
+    if not follows_dynamics(mdp, s, a, s2, mask):
         return None
     phi: NDArray[np.float64] = mdp.expected_features[s, a]
     return phi

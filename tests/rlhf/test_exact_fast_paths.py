@@ -12,19 +12,21 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rlhf.labelers import make_synthetic_dataset
-from rlhf.learners import ExactRegretLearner, PreferenceLearner, RegretLearner
+from rlhf.learners import ExactRegretLearner, PreferenceLearner, RegretLearner, _second_order
 from rlhf.learners import exact_regret as exact_regret_module
 from rlhf.learners._exact_step import (
     INTERLEAVE_MIN_ROWS,
     ExactStatisticsLabels,
     ExactStatisticsVJP,
+    extra_rows,
     fast_statistics,
     interleaved_order,
+    log_of_products,
 )
 from rlhf.learners._gradients import analytic_gradient, loss_and_gradients
 from rlhf.learners._pair_statistics import GroupedLabels, TablePairs
-from rlhf.learners._second_order import fit_logistic_newton
-from rlhf.learners.exact_regret import linearised_design
+from rlhf.learners._second_order import DenseDesign, PairDesign, fit_logistic_newton
+from rlhf.learners.exact_regret import linearised_design, linearised_pairs
 from rlhf.successor_features import PolicySet
 
 
@@ -67,6 +69,81 @@ def test_fast_labels_equal_grouped_labels(z, seed, merged):
     torch.testing.assert_close(fast.residual(zt), base.residual(zt), rtol=1e-12, atol=1e-15)
     assert fast.accuracy(zt) == base.accuracy(zt) or np.isnan(base.accuracy(zt))
     torch.testing.assert_close(fast.per_pair(zt), base.per_pair(zt))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    m=st.lists(st.floats(0.5, 1.0), min_size=1, max_size=200),
+    chunk=st.sampled_from([1, 2, 7, 512]),
+)
+def test_log_of_products_is_the_sum_of_logs(m, chunk):
+    x = torch.tensor(m, dtype=torch.float64)
+    want = float(torch.log(x).sum())
+    assert float(log_of_products(x, chunk)) == pytest.approx(want, rel=1e-13, abs=1e-13)
+
+
+def test_log_of_products_does_not_underflow_and_keeps_nan():
+    x = torch.full((100_003,), 0.5, dtype=torch.float64)  # 0.5 ** 100003 underflows as one product
+    assert float(log_of_products(x)) == pytest.approx(100_003 * np.log(0.5), rel=1e-13)
+    x[5] = float("nan")
+    assert np.isnan(float(log_of_products(x)))
+
+
+def test_extra_rows_repeat_each_row_once_per_further_pair():
+    c = torch.tensor([1.0, 3.0, 1.0, 2.0], dtype=torch.float64)
+    assert extra_rows(c, "cpu").tolist() == [1, 1, 3]
+    assert extra_rows(None, "cpu").numel() == 0
+    assert extra_rows(torch.tensor([1.0, 1.5], dtype=torch.float64), "cpu") is None
+    assert extra_rows(torch.tensor([0.0, 2.0], dtype=torch.float64), "cpu") is None
+
+
+def test_fast_labels_with_fractional_counts_sum_the_logs():
+    """Counts that are not whole numbers (not made by the builders) take the per-row logs: same loss."""
+    base = GroupedLabels(
+        torch.tensor([0.2, 0.9, 0.5], dtype=torch.float64), torch.tensor([1.5, 2.0, 0.25], dtype=torch.float64),
+        torch.tensor([0.0, 2.0, 0.0], dtype=torch.float64), torch.tensor([1.5, 0.0, 0.0], dtype=torch.float64),
+        torch.tensor([0, 1, 2], dtype=torch.int32), 4,
+    )  # fmt: skip
+    fast = ExactStatisticsLabels.from_labels(base)
+    assert fast.extra_rows is None
+    z = torch.tensor([0.3, -2.0, 40.0], dtype=torch.float64)
+    assert float(fast.loss(z)) == pytest.approx(float(base.loss(z)), rel=1e-12)
+
+
+def test_pair_design_products_equal_the_dense_matrix(monkeypatch):
+    rng = np.random.default_rng(5)
+    segs = torch.tensor(rng.normal(size=(11, 3)), dtype=torch.float64)
+    first = torch.tensor(rng.integers(0, 11, size=50), dtype=torch.int32)
+    second = torch.tensor(rng.integers(0, 11, size=50), dtype=torch.int32)
+    pairs = PairDesign(segs, first, second)
+    dense = DenseDesign(segs[first.long()] - segs[second.long()])
+    torch.testing.assert_close(pairs.dense(), dense.matrix, rtol=0, atol=0)
+    w = torch.tensor(rng.normal(size=3), dtype=torch.float64)
+    r = torch.tensor(rng.normal(size=50), dtype=torch.float64)
+    h = torch.tensor(rng.random(50), dtype=torch.float64)
+    want_gram = dense.matrix.T @ (dense.matrix * h[:, None])
+    for block in (7, 50, 1 << 16):  # blocks that do and do not divide the rows
+        monkeypatch.setattr(_second_order, "GRAM_CHUNK", block)
+        for design in (pairs, dense):
+            torch.testing.assert_close(design.mv(w), dense.matrix @ w, rtol=1e-13, atol=1e-13)
+            torch.testing.assert_close(design.rmv(r), dense.matrix.T @ r, rtol=1e-13, atol=1e-13)
+            torch.testing.assert_close(design.gram(h), want_gram, rtol=1e-13, atol=1e-13)
+
+
+def test_newton_on_the_pair_design_equals_newton_on_the_matrix(case):
+    m, data = case
+    learner = _learner(m, warm_start="none")
+    stats = _stats(learner, data)
+    score = learner.model.score
+    with torch.no_grad():
+        stats.differences(score.flat_score_table())
+    basis = score.linearised_advantage(score.optimal_actions)
+    w0 = torch.zeros(4, dtype=torch.float64)
+    kw = dict(scale=1.0, weight_decay=0.01, max_iter=3)
+    a = fit_logistic_newton(linearised_pairs(stats, basis), stats.labels, w0, **kw)
+    b = fit_logistic_newton(linearised_design(stats, basis), stats.labels, w0, **kw)
+    assert a.n_iter == b.n_iter and a.loss == pytest.approx(b.loss, rel=1e-12)
+    torch.testing.assert_close(a.weights, b.weights, rtol=1e-10, atol=1e-12)
 
 
 def test_fast_step_equals_the_generic_statistics_step(case):

@@ -39,11 +39,11 @@ def policy_set(mdp, mdps):
     return mdps.policy_set(mdp, n_policies=20)
 
 
-@pytest.mark.parametrize("chunk", [1 << 16, 37])
-def test_sufficient_statistics_reproduce_the_pairs(mdp, noisy, chunk):
+@pytest.mark.parametrize(("chunk", "by_segments"), [(1 << 16, None), (1 << 16, False), (37, False)])
+def test_sufficient_statistics_reproduce_the_pairs(mdp, noisy, chunk, by_segments):
     a = as_tabular_mdp(mdp)
     pairs = PairBatch.from_dataset(noisy, a, with_features=True)
-    stats = feature_pairs(noisy, a, chunk=chunk)
+    stats = feature_pairs(noisy, a, chunk=chunk, by_segments=by_segments)
     rows, labels = stats.rows, stats.labels
     assert rows.shape[0] < len(pairs) and len(stats) == len(pairs)  # 4-feature sums of short segments repeat
     assert labels.counts is not None and float(labels.counts.sum()) == len(pairs)
@@ -130,3 +130,37 @@ def test_deterministic_mdps_gather_the_same_realised_features(mdp, noisy):
     batch = PairBatch.from_dataset(noisy, a, with_features=True).first
     s, act, s2 = noisy.first.states[:, :-1], noisy.first.actions, noisy.first.states[:, 1:]
     np.testing.assert_array_equal(batch.features.numpy(), a.transition_features(s, act, s2))
+
+
+def _same_feature_pairs(x, y) -> None:
+    torch.testing.assert_close(x.rows, y.rows, rtol=0, atol=0)
+    for name in ("label_means", "counts", "preferred_first", "preferred_second", "pair_rows"):
+        u, v = getattr(x.labels, name), getattr(y.labels, name)
+        assert (u is None) == (v is None), name
+        if u is not None:
+            assert u.dtype == v.dtype and torch.equal(u, v), name
+
+
+@pytest.mark.parametrize("label_model", ["partial_return", "regret"])
+def test_feature_pairs_by_segments_equal_the_chunked_sums(mdps, label_model):
+    """On a deterministic MDP the rows come from Φ of the distinct segments: bit for bit the chunked
+    per-pair sums (same rows, order, counts and labels), terminal states included."""
+    m = mdps.grid_mdp()
+    a = as_tabular_mdp(m)
+    data = make_synthetic_dataset(
+        m, 2000, np.random.default_rng(11), label_model=label_model, noise="stochastic"
+    )
+    _same_feature_pairs(
+        feature_pairs(data, a, by_segments=True), feature_pairs(data, a, by_segments=False, chunk=97)
+    )
+
+
+def test_feature_pairs_by_segments_need_deterministic_dynamics(mdps):
+    m = mdps.grid_mdp(slip=0.2)
+    a = as_tabular_mdp(m)
+    data = make_synthetic_dataset(
+        m, 300, np.random.default_rng(12), label_model="partial_return", noise="stochastic"
+    )
+    _same_feature_pairs(feature_pairs(data, a), feature_pairs(data, a, by_segments=False))  # falls back
+    with pytest.raises(ValueError, match="deterministic"):
+        feature_pairs(data, a, by_segments=True)
