@@ -15,8 +15,11 @@ the same loss and gradient (to float round-off) with fewer of those passes:
 * :class:`ExactStatisticsVJP` — the forward of the exact score (one re-planning, the envelope
   gradient of :mod:`rlhf.learners._gradients`) writing the pairs' score differences into a buffer
   reused across steps, and its transpose by two ``scatter_add_`` (int64 indices) into separate sums;
-* :func:`fast_statistics` — the rows in an interleaved order (:func:`interleaved_order`): the
-  statistics list pairs sorted by first segment, and a scatter-add into runs of one destination is a
+* :func:`merge_reversed` — a pair ``(v, u)`` and a pair ``(u, v)`` are one row (``BCE(−z, 1 − y) =
+  BCE(z, y)``): 917k → 853k rows for 1M random pairs on MDP_100;
+* :func:`fast_statistics` — both of these from 65,536 distinct pairs on, the rows in an interleaved
+  order (:func:`interleaved_order`): the statistics list pairs sorted by first segment, and a
+  scatter-add into runs of one destination is a
   chain of dependent additions (≈ 3.8 ms for 917k rows, against ≈ 1 ms in an order whose consecutive
   rows have different destinations). Only the summation order changes (round-off).
 
@@ -46,6 +49,7 @@ __all__ = [
     "fast_statistics",
     "interleaved_order",
     "log_of_products",
+    "merge_reversed",
 ]
 
 DENSE_MAP_LIMIT = 1 << 20
@@ -69,6 +73,11 @@ class ExactStatisticsLabels(GroupedLabels):
     """``(R,)``: ``c ȳ`` per row."""
     extra_rows: torch.Tensor | None = None
     """Row ``i`` listed ``c_i − 1`` times, ascending (:func:`extra_rows`); ``None``: counts not whole."""
+    pair_flipped: torch.Tensor | None = None
+    """``(N,)`` bool: the pair is its row's pair reversed (its logit is ``−z``; :func:`merge_reversed`)."""
+    tie_correct: torch.Tensor | None = None
+    """``(R,)``: pairs of the row labelled < 0.5 in their own order — those :meth:`accuracy` counts as
+    right at ``z = 0``, as for unmerged rows (``None``: :attr:`preferred_second`)."""
 
     @classmethod
     def from_labels(cls, labels: GroupedLabels) -> ExactStatisticsLabels:
@@ -127,6 +136,23 @@ class ExactStatisticsLabels(GroupedLabels):
             total = total + log_of_products(repeated)
         return total
 
+    def accuracy(self, z: torch.Tensor) -> float:
+        if self.tie_correct is None:
+            return super().accuracy(z)
+        decided = float(self.preferred_first.sum() + self.preferred_second.sum())
+        if decided == 0:
+            return float("nan")
+        right = (
+            torch.dot(self.preferred_first, (z > 0).double())
+            + torch.dot(self.preferred_second, (z < 0).double())
+            + torch.dot(self.tie_correct, (z == 0).double())
+        )
+        return float(right) / decided
+
+    def per_pair(self, z: torch.Tensor) -> torch.Tensor:
+        out = z[self.pair_rows]
+        return out if self.pair_flipped is None else torch.where(self.pair_flipped, -out, out)
+
     def residual(self, z: torch.Tensor) -> torch.Tensor:
         """As :class:`GroupedLabels`, in a buffer that the next call overwrites."""
         last = self._last
@@ -155,6 +181,8 @@ class ExactStatisticsLabels(GroupedLabels):
             half_minus_label=self.half_minus_label[order],
             weighted_label=self.weighted_label[order],
             extra_rows=extra_rows(None if c is None else c[order], order.device),
+            pair_flipped=self.pair_flipped,
+            tie_correct=None if self.tie_correct is None else self.tie_correct[order],
         )
 
 
@@ -260,16 +288,53 @@ def interleaved_order(n_rows: int, k: int = INTERLEAVE) -> torch.Tensor:
     return torch.argsort((idx % m) * (n_rows + 1) + idx // m)
 
 
+def merge_reversed(stats: TablePairs) -> TablePairs:
+    """``stats`` with each distinct pair listed once as (lower, higher) segment number: the rows of
+    ``(u, v)`` and ``(v, u)`` merged, a reversed pair's label ``y`` counted as ``1 − y`` (its logit is
+    ``−z``, and ``BCE(−z, 1 − y) = BCE(z, y)``). The same loss and gradient to round-off; per-pair
+    logits and accuracy as before (:attr:`ExactStatisticsLabels.pair_flipped`, ``tie_correct``).
+    Rows in ascending (lower, higher) order; labels :class:`ExactStatisticsLabels`."""
+    labels = stats.labels
+    first, second = stats.first.long(), stats.second.long()
+    u = stats.n_segments
+    flipped = first > second
+    key = torch.where(flipped, second * u + first, first * u + second)
+    uniq, row = torch.unique(key, sorted=True, return_inverse=True)
+    n_rows = int(uniq.shape[0])
+    c = labels.counts if labels.counts is not None else torch.ones_like(labels.label_means)
+    cy = labels.label_means * c
+
+    def merged(x: torch.Tensor) -> torch.Tensor:
+        return x.new_zeros(n_rows).index_add_(0, row, x)
+
+    counts = merged(c)
+    means = merged(torch.where(flipped, c - cy, cy)) / counts
+    pf, ps = labels.preferred_first, labels.preferred_second
+    grouped = GroupedLabels(
+        means,
+        None if bool((counts == 1.0).all()) else counts,
+        merged(torch.where(flipped, ps, pf)),
+        merged(torch.where(flipped, pf, ps)),
+        row[labels.pair_rows.long()].to(labels.pair_rows.dtype),
+        labels.n_pairs,
+    )
+    fast = ExactStatisticsLabels.from_labels(grouped)
+    fast = replace(fast, pair_flipped=flipped[labels.pair_rows.long()], tie_correct=merged(ps))
+    dtype = stats.first.dtype
+    return replace(stats, first=(uniq // u).to(dtype), second=(uniq % u).to(dtype), labels=fast)
+
+
 def fast_statistics(stats: TablePairs, min_rows: int = INTERLEAVE_MIN_ROWS) -> TablePairs:
-    """``stats`` with :class:`ExactStatisticsLabels` (the same pairs and labels), its rows in
-    :func:`interleaved_order` from ``min_rows`` rows on (the loss and gradient are the same up to
-    summation order)."""
+    """``stats`` with :class:`ExactStatisticsLabels` (the same pairs and labels); from ``min_rows`` rows
+    on, reversed pairs merged (:func:`merge_reversed`: ≈ 7 % fewer rows for 1M random pairs) and the
+    rows in :func:`interleaved_order` (the loss and gradient are the same up to summation order)."""
     if isinstance(stats.labels, ExactStatisticsLabels):
         return stats
-    labels = ExactStatisticsLabels.from_labels(stats.labels)
     n_rows = int(stats.first.shape[0])
     if n_rows < min_rows:
-        return replace(stats, labels=labels)
-    order = interleaved_order(n_rows).to(stats.first.device)
-    labels = labels.permuted(order)
+        return replace(stats, labels=ExactStatisticsLabels.from_labels(stats.labels))
+    stats = merge_reversed(stats)
+    assert isinstance(stats.labels, ExactStatisticsLabels)
+    order = interleaved_order(int(stats.first.shape[0])).to(stats.first.device)
+    labels = stats.labels.permuted(order)
     return replace(stats, first=stats.first[order], second=stats.second[order], labels=labels)

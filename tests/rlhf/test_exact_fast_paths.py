@@ -22,6 +22,7 @@ from rlhf.learners._exact_step import (
     fast_statistics,
     interleaved_order,
     log_of_products,
+    merge_reversed,
 )
 from rlhf.learners._gradients import analytic_gradient, loss_and_gradients
 from rlhf.learners._pair_statistics import GroupedLabels, TablePairs
@@ -160,8 +161,7 @@ def test_fast_step_equals_the_generic_statistics_step(case):
         fast_vjp = ExactStatisticsVJP(learner.model.score, fast)
         lb, zb, gb = loss_and_gradients(learner.model, fast_vjp, fast.labels, None, **kw)
     assert float(lb) == pytest.approx(float(la), rel=1e-13)
-    order = interleaved_order(len(stats.first))
-    torch.testing.assert_close(zb, za[order], rtol=1e-13, atol=1e-13)  # the fast rows: permuted
+    assert len(zb) < len(za)  # reversed pairs merged
     torch.testing.assert_close(fast.labels.per_pair(zb), stats.labels.per_pair(za), rtol=1e-13, atol=1e-13)
     assert fast.labels.accuracy(zb) == stats.labels.accuracy(za)
     for x, y in zip(gb, ga):
@@ -186,15 +186,62 @@ def test_interleaved_order_is_a_permutation_of_far_apart_rows(n, k):
 def test_fast_statistics_keeps_every_pair_its_row(case):
     m, data = case
     stats = _stats(_learner(m, warm_start="none"), data)
-    fast = fast_statistics(stats, min_rows=0)  # interleaved
+    fast = fast_statistics(stats, min_rows=0)  # reversed pairs merged, interleaved
     old, new = stats.labels, fast.labels
-    pair_old, pair_new = old.pair_rows.long(), new.pair_rows.long()
-    torch.testing.assert_close(fast.first[pair_new], stats.first[pair_old])
-    torch.testing.assert_close(fast.second[pair_new], stats.second[pair_old])
-    torch.testing.assert_close(new.label_means[pair_new], old.label_means[pair_old])
-    assert old.counts is not None and new.counts is not None
-    torch.testing.assert_close(new.counts[pair_new], old.counts[pair_old])
+    assert isinstance(new, ExactStatisticsLabels) and new.pair_flipped is not None
+    pair_old, pair_new, flip = old.pair_rows.long(), new.pair_rows.long(), new.pair_flipped
+    assert bool(flip.any()) and not bool(flip.all())
+    assert bool((fast.first <= fast.second).all())
+    first_old, second_old = stats.first[pair_old], stats.second[pair_old]
+    torch.testing.assert_close(fast.first[pair_new], torch.where(flip, second_old, first_old))
+    torch.testing.assert_close(fast.second[pair_new], torch.where(flip, first_old, second_old))
+    assert float(new.counts.sum()) == len(data) and len(fast.first) == len(
+        torch.unique(fast.first * 10_000 + fast.second)
+    )
+    # every row's mean label is the mean of its pairs' labels, a reversed pair's as 1 − y
+    pair_label = torch.tensor(np.asarray(data.labels, dtype=np.float64))
+    own = torch.where(flip, 1.0 - pair_label, pair_label)
+    sums = torch.zeros(len(fast.first), dtype=torch.float64).index_add_(0, pair_new, own)
+    torch.testing.assert_close(new.label_means * new.counts, sums, rtol=1e-12, atol=1e-12)
     assert fast_statistics(fast) is fast
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**16), n_segments=st.integers(1, 6), n_pairs=st.integers(1, 60))
+def test_merged_reversed_pairs_keep_loss_residual_logits_and_accuracy(seed, n_segments, n_pairs):
+    """Merging (u, v) with (v, u): Eq. 1 and its gradient through the rows, every pair's logit and the
+    accuracy (ties at z = 0 counted as in the dataset's order) are those of the unmerged rows."""
+    rng = np.random.default_rng(seed)
+    pairs = rng.integers(0, n_segments, size=(n_pairs, 2))
+    keys = pairs[:, 0] * n_segments + pairs[:, 1]
+    distinct, rows = np.unique(keys, return_inverse=True)
+    labels = rng.choice([0.0, 0.5, 1.0, 0.25], size=n_pairs)
+    stats = TablePairs(
+        torch.zeros((n_segments, 1), dtype=torch.int64),
+        torch.tensor(distinct // n_segments, dtype=torch.int32),
+        torch.tensor(distinct % n_segments, dtype=torch.int32),
+        GroupedLabels.from_rows(rows.reshape(-1), labels, "cpu"),
+        n_table=1,
+    )
+    merged = merge_reversed(stats)
+    scores = torch.tensor(rng.normal(size=n_segments) * rng.choice([0.0, 1.0, 30.0]), dtype=torch.float64)
+    if rng.random() < 0.3:
+        scores = torch.round(scores)  # ties between segments: z = 0 on rows of distinct segments
+    z_old = scores[stats.first.long()] - scores[stats.second.long()]
+    z_new = scores[merged.first.long()] - scores[merged.second.long()]
+    old, new = stats.labels, merged.labels
+    assert float(new.loss(z_new)) == pytest.approx(float(old.loss(z_old)), rel=1e-12, abs=1e-15)
+    g_old = torch.zeros(n_segments, dtype=torch.float64)
+    g_old.index_add_(0, stats.first.long(), old.residual(z_old)).index_add_(
+        0, stats.second.long(), -old.residual(z_old)
+    )
+    r_new = new.residual(z_new)
+    g_new = torch.zeros(n_segments, dtype=torch.float64)
+    g_new.index_add_(0, merged.first.long(), r_new).index_add_(0, merged.second.long(), -r_new)
+    torch.testing.assert_close(g_new, g_old, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(new.per_pair(z_new), old.per_pair(z_old), rtol=0, atol=1e-12)
+    a_old, a_new = old.accuracy(z_old), new.accuracy(z_new)
+    assert a_new == pytest.approx(a_old) or (np.isnan(a_old) and np.isnan(a_new))
     kept = fast_statistics(stats)  # fewer rows than INTERLEAVE_MIN_ROWS: the sorted order
     assert len(stats.first) < INTERLEAVE_MIN_ROWS
     assert torch.equal(kept.first, stats.first) and torch.equal(kept.labels.pair_rows, old.pair_rows)
