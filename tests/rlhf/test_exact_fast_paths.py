@@ -51,6 +51,17 @@ def _stats(learner, data) -> TablePairs:
     return stats
 
 
+def _planned_at_zero(case) -> tuple[TablePairs, torch.Tensor]:
+    """The case's statistics and the linearised advantage basis of the policy planned at w = 0."""
+    m, data = case
+    learner = _learner(m, warm_start="none")
+    stats = _stats(learner, data)
+    score = learner.model.score
+    with torch.no_grad():
+        stats.differences(score.flat_score_table())
+    return stats, score.linearised_advantage(score.optimal_actions)
+
+
 @settings(max_examples=40, deadline=None)
 @given(
     z=st.lists(st.floats(-800, 800, allow_nan=False), min_size=1, max_size=30),
@@ -132,13 +143,7 @@ def test_pair_design_products_equal_the_dense_matrix(monkeypatch):
 
 
 def test_newton_on_the_pair_design_equals_newton_on_the_matrix(case):
-    m, data = case
-    learner = _learner(m, warm_start="none")
-    stats = _stats(learner, data)
-    score = learner.model.score
-    with torch.no_grad():
-        stats.differences(score.flat_score_table())
-    basis = score.linearised_advantage(score.optimal_actions)
+    stats, basis = _planned_at_zero(case)
     w0 = torch.zeros(4, dtype=torch.float64)
     kw = dict(scale=1.0, weight_decay=0.01, max_iter=3)
     a = fit_logistic_newton(linearised_pairs(stats, basis), stats.labels, w0, **kw)
@@ -287,13 +292,8 @@ def _objective(design, labels, w, wd):
 
 
 def test_newton_reaches_the_optimum_scipy_finds_on_noisy_labels(case):
-    m, data = case
-    learner = _learner(m, warm_start="none")
-    stats = _stats(learner, data)
-    score = learner.model.score
-    with torch.no_grad():
-        stats.differences(score.flat_score_table())
-    design = linearised_design(stats, score.linearised_advantage(score.optimal_actions))
+    stats, basis = _planned_at_zero(case)
+    design = linearised_design(stats, basis)
     w0 = torch.zeros(4, dtype=torch.float64)
     fit = fit_logistic_newton(design, stats.labels, w0, scale=1.0, weight_decay=0.0, max_iter=50)
     assert fit.converged and fit.n_iter < 50
