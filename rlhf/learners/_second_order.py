@@ -301,7 +301,7 @@ def fit_logistic_newton(
     n = targets.n_pairs
     counts = targets.counts if isinstance(targets, GroupedLabels) else None
     x: LinearDesign = DenseDesign(design) if isinstance(design, torch.Tensor) else design
-    eye = torch.eye(x.n_columns, dtype=w0.dtype, device=w0.device)
+    eye = torch.eye(x.n_columns, dtype=torch.float64, device=w0.device)
 
     def objective_at(w: torch.Tensor) -> tuple[float, torch.Tensor]:
         z = x.mv(w)
