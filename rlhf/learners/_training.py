@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -34,6 +35,7 @@ __all__ = [
     "HostStep",
     "Minibatches",
     "OptimizerName",
+    "StepSettings",
     "analytic_step",
     "data_objective",
     "make_optimizer",
@@ -213,6 +215,17 @@ class Minibatches:
         return rows
 
 
+@dataclass(frozen=True)
+class StepSettings:
+    """What a hand-derived Adam step (:class:`AnalyticStep`, :class:`HostStep`) takes from its learner."""
+
+    learning_rate: float
+    warmup_steps: int
+    weight_decay: float
+    fit_score: bool
+    fit_beta: bool
+
+
 class AnalyticStep:
     """One Adam step on hand-derived gradients (no autograd graph), by ``torch.optim.adam.adam``.
 
@@ -226,19 +239,18 @@ class AnalyticStep:
         pairs: TrainingData,
         score_vjp: ScoreVJP,
         params: Sequence[torch.nn.Parameter],
-        *,
-        learning_rate: float,
-        warmup_steps: int,
-        weight_decay: float,
-        fit_score: bool,
-        fit_beta: bool,
+        settings: StepSettings,
     ) -> None:
         self.model, self.score_vjp = model, score_vjp
         self.targets = training_targets(pairs)
         self.params: list[torch.Tensor] = list(params)
-        self.learning_rate, self.warmup_steps = learning_rate, warmup_steps
-        self.weight_decay, self.fit_score, self.fit_beta = weight_decay, fit_score, fit_beta
-        fixed = None if fit_beta else model.scale().detach()
+        self.learning_rate, self.warmup_steps = settings.learning_rate, settings.warmup_steps
+        self.weight_decay, self.fit_score, self.fit_beta = (
+            settings.weight_decay,
+            settings.fit_score,
+            settings.fit_beta,
+        )
+        fixed = None if self.fit_beta else model.scale().detach()
         unit = fixed is not None and fixed.device.type == "cpu" and fixed.numel() == 1 and float(fixed) == 1.0
         self.fixed_beta: torch.Tensor | float | None = 1.0 if unit else fixed
         self.exp_avgs = [torch.zeros_like(p) for p in self.params]
@@ -295,21 +307,20 @@ class HostStep:
         pairs: PairStatistics,
         kernel: Kernel,
         params: Sequence[torch.nn.Parameter],
-        *,
-        learning_rate: float,
-        warmup_steps: int,
-        weight_decay: float,
-        fit_score: bool,
-        fit_beta: bool,
+        settings: StepSettings,
     ) -> None:
         self.kernel, self.labels = kernel, HostLabels(pairs.labels)
         self.arrays: list[NDArray[np.float64]] = [p.detach().numpy() for p in params]
         self.adam = HostAdam(self.arrays)
         self.score_arrays = [q.detach().numpy() for q in model.score.parameters()]
         self.log_beta = model.scale.log_beta.detach().numpy()
-        self.fixed_beta = None if fit_beta else math.exp(float(self.log_beta))
-        self.learning_rate, self.warmup_steps = learning_rate, warmup_steps
-        self.weight_decay, self.fit_score, self.fit_beta = weight_decay, fit_score, fit_beta
+        self.learning_rate, self.warmup_steps = settings.learning_rate, settings.warmup_steps
+        self.weight_decay, self.fit_score, self.fit_beta = (
+            settings.weight_decay,
+            settings.fit_score,
+            settings.fit_beta,
+        )
+        self.fixed_beta = None if self.fit_beta else math.exp(float(self.log_beta))
         self.n = self.labels.n_pairs
 
     def __call__(self, rows: torch.Tensor | None, best: BestParameters) -> tuple[float, torch.Tensor]:
@@ -340,20 +351,14 @@ def analytic_step(
     params: Sequence[torch.nn.Parameter],
     *,
     host: bool,
-    learning_rate: float,
-    warmup_steps: int,
-    weight_decay: float,
-    fit_score: bool,
-    fit_beta: bool,
+    settings: StepSettings,
 ) -> AnalyticStep | HostStep:
     """The hand-derived Adam step: :class:`HostStep` where ``host`` is allowed and the score has a host
     kernel on these statistics (CPU, float64, full batch), else :class:`AnalyticStep` (torch ops)."""
     kernel = None if not host or isinstance(pairs, PairBatch) else host_kernel(model.score, pairs)
     if kernel is not None and not isinstance(pairs, PairBatch) and model.scale.log_beta.device.type == "cpu":
-        return HostStep(model, pairs, kernel, params, learning_rate=learning_rate, warmup_steps=warmup_steps,
-                        weight_decay=weight_decay, fit_score=fit_score, fit_beta=fit_beta)  # fmt: skip
-    return AnalyticStep(model, pairs, score_vjp, params, learning_rate=learning_rate, warmup_steps=warmup_steps,
-                        weight_decay=weight_decay, fit_score=fit_score, fit_beta=fit_beta)  # fmt: skip
+        return HostStep(model, pairs, kernel, params, settings=settings)
+    return AnalyticStep(model, pairs, score_vjp, params, settings=settings)
 
 
 class AutogradStep:

@@ -47,6 +47,7 @@ from rlhf.learners._training import (
     HostStep,
     Minibatches,
     OptimizerName,
+    StepSettings,
     analytic_step,
     data_objective,
     make_optimizer,
@@ -339,6 +340,12 @@ class PreferenceLearner(Generic[ScoreT]):
             torch.set_num_threads(previous_threads)
         return self
 
+    def _step_settings(self) -> StepSettings:
+        """The settings of this learner's hand-derived Adam steps."""
+        return StepSettings(
+            self.learning_rate, self.warmup_steps, self.weight_decay, self.fit_reward, self.fit_beta
+        )
+
     def _make_step(
         self, pairs: TrainingData, params: list[torch.nn.Parameter]
     ) -> tuple[AnalyticStep | HostStep | AutogradStep, torch.optim.lr_scheduler.LambdaLR | None]:
@@ -347,9 +354,9 @@ class PreferenceLearner(Generic[ScoreT]):
         if (self.optimizer_name == "adam" and self._host is not None) or not isinstance(pairs, PairBatch):
             vjp = analytic_gradient(self.model.score, pairs)
         if vjp is not None:
-            step = analytic_step(model, pairs, vjp, params, host=bool(self._host),
-                                 learning_rate=self.learning_rate, warmup_steps=self.warmup_steps,
-                                 weight_decay=self.weight_decay, fit_score=self.fit_reward, fit_beta=self.fit_beta)  # fmt: skip
+            step = analytic_step(
+                model, pairs, vjp, params, host=bool(self._host), settings=self._step_settings()
+            )
             return step, None
         assert isinstance(
             pairs, PairBatch

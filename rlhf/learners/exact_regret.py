@@ -213,10 +213,8 @@ class ExactRegretLearner(RewardLearner[ExactRegret]):
         assert isinstance(pairs, TablePairs)
         model = cast("PreferenceModel[ScoreModel]", self.model)
         step = AnalyticStep(
-            model, pairs, ExactStatisticsVJP(score, pairs), params, learning_rate=self.learning_rate,
-            warmup_steps=self.warmup_steps, weight_decay=self.weight_decay, fit_score=self.fit_reward,
-            fit_beta=self.fit_beta,
-        )  # fmt: skip
+            model, pairs, ExactStatisticsVJP(score, pairs), params, settings=self._step_settings()
+        )
         return step, None
 
     # ------------------------------------------------------------------ the linearised warm start
