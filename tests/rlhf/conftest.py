@@ -269,10 +269,34 @@ def policy_set(mdp: Any, n_policies: int, seed: int = 0) -> Any:
     )  # fmt: skip
 
 
+def learner(kind: str, mdp: Any, policy_set: Any, **kw: Any) -> Any:
+    """A learner of ``kind`` on ``mdp`` (CPU unless ``device`` is given): ``pr_reward``, ``pr_tabular``,
+    ``advantage``, ``regret_sf_reward`` / ``regret_sf_tabular`` (over ``policy_set``),
+    ``regret_exact_reward`` / ``regret_exact_tabular``."""
+    from rlhf.learners import AdvantageLearner, ExactRegretLearner, PartialReturnLearner, RegretLearner
+
+    kw.setdefault("device", "cpu")
+    if kind == "pr_reward":
+        return PartialReturnLearner(mdp, features="reward", **kw)
+    if kind == "pr_tabular":
+        return PartialReturnLearner(mdp, features="tabular", **kw)
+    if kind == "advantage":
+        return AdvantageLearner(mdp, **kw)
+    if kind == "regret_sf_reward":
+        return RegretLearner(mdp, features="reward", policy_set=policy_set, **kw)
+    if kind == "regret_sf_tabular":
+        return RegretLearner(mdp, features="tabular", policy_set=policy_set, **kw)
+    if kind == "regret_exact_reward":
+        return ExactRegretLearner(mdp, features="reward", **kw)
+    if kind == "regret_exact_tabular":
+        return ExactRegretLearner(mdp, features="tabular", **kw)
+    raise AssertionError(kind)
+
+
 @pytest.fixture(scope="session")
 def mdps() -> SimpleNamespace:
     """The builders: ``random_mdp``, ``chain_mdp``, ``random_arrays``, ``grid_mdp``, ``TabularEnv``,
-    ``StateEnv``, ``make_grid_env`` (registered as ``GRID_ENV_ID``), ``TinyMDP``, ``policy_set``."""
+    ``StateEnv``, ``make_grid_env`` (registered as ``GRID_ENV_ID``), ``TinyMDP``, ``policy_set``, ``learner``."""
     return SimpleNamespace(
         TinyMDP=TinyMDP,
         random_mdp=random_mdp,
@@ -285,4 +309,5 @@ def mdps() -> SimpleNamespace:
         GRID_ENV_ID=GRID_ENV_ID,
         GRID_MOVES=GRID_MOVES,
         policy_set=policy_set,
+        learner=learner,
     )

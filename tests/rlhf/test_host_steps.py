@@ -14,9 +14,7 @@ from torch.optim.adam import adam as torch_adam
 
 from rlhf.labelers import make_synthetic_dataset
 from rlhf.learners import (
-    AdvantageLearner,
     ExactRegretLearner,
-    PartialReturnLearner,
     RegretLearner,
     _host_steps,
 )
@@ -47,19 +45,14 @@ def dataset(mdp):
     return make_synthetic_dataset(mdp, 400, np.random.default_rng(2), noise="stochastic", gamma=0.95)
 
 
-def make(kind: str, mdp, policy_set, **kw):
-    kw.setdefault("device", "cpu")
-    if kind == "pr_reward":
-        return PartialReturnLearner(mdp, features="reward", **kw)
-    if kind == "pr_tabular":
-        return PartialReturnLearner(mdp, features="tabular", **kw)
-    if kind == "advantage":
-        return AdvantageLearner(mdp, **kw)
-    features = "reward" if kind.startswith("sf_reward") else "tabular"
-    return RegretLearner(mdp, features=features, policy_set=policy_set, gamma=0.95, **kw)
+def make(mdps, kind: str, mdp, policy_set, **kw):
+    """``mdps.learner`` with the dataset's γ = 0.95 for the regret kinds."""
+    if kind.startswith("regret"):
+        kw.setdefault("gamma", 0.95)
+    return mdps.learner(kind, mdp, policy_set, **kw)
 
 
-KINDS = ["pr_reward", "pr_tabular", "advantage", "sf_reward", "sf_tabular"]
+KINDS = ["pr_reward", "pr_tabular", "advantage", "regret_sf_reward", "regret_sf_tabular"]
 
 
 # ------------------------------------------------------------------------------------------------ Adam
@@ -123,9 +116,13 @@ def test_the_torch_branch_is_chosen_by_the_number_of_rows(monkeypatch) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ kernels
-@pytest.mark.parametrize("kind", [*KINDS, "sf_reward_hard", "sf_tabular_hard", "sf_reward_sparse"])
+@pytest.mark.parametrize(
+    "kind", [*KINDS, "regret_sf_reward_hard", "regret_sf_tabular_hard", "regret_sf_reward_sparse"]
+)
 @pytest.mark.parametrize("matrix", [False, True])
-def test_kernels_give_the_torch_forward_and_vjp(kind, matrix, mdp, policy_set, dataset, monkeypatch) -> None:
+def test_kernels_give_the_torch_forward_and_vjp(
+    kind, matrix, mdps, mdp, policy_set, dataset, monkeypatch
+) -> None:
     """The host kernel's score differences and ``g ↦ ∂(g·d)/∂θ`` equal the torch hand-derived ones, on
     the sparse-count (``matrix``) and the gather statistics, for T > 0 and the hard max (T = 0), dense
     and sparse transitions, and pairs sorted or not by their first segment."""
@@ -135,7 +132,7 @@ def test_kernels_give_the_torch_forward_and_vjp(kind, matrix, mdp, policy_set, d
         kw["temperature"] = 0.0
     if kind.endswith("_sparse"):
         kw["transition_format"] = "sparse"
-    learner = make(kind.removesuffix("_hard").removesuffix("_sparse"), mdp, policy_set, **kw)
+    learner = make(mdps, kind.removesuffix("_hard").removesuffix("_sparse"), mdp, policy_set, **kw)
     data = learner._data(dataset, fit=True)
     score = learner.model.score
     kernel = host_kernel(score, data)
@@ -155,15 +152,15 @@ def test_kernels_give_the_torch_forward_and_vjp(kind, matrix, mdp, policy_set, d
         np.testing.assert_allclose(kernel()[1](g), vjp(g), rtol=1e-12, atol=1e-12)
 
 
-def test_only_the_supported_models_get_a_host_kernel(mdp, policy_set, dataset) -> None:
+def test_only_the_supported_models_get_a_host_kernel(mdps, mdp, policy_set, dataset) -> None:
     exact = ExactRegretLearner(mdp, features="reward", warm_start="none", device="cpu")
     assert host_kernel(exact.model.score, exact._data(dataset, fit=True)) is None
-    pr = make("pr_reward", mdp, policy_set)
-    table = make("pr_tabular", mdp, policy_set)
+    pr = make(mdps, "pr_reward", mdp, policy_set)
+    table = make(mdps, "pr_tabular", mdp, policy_set)
     assert host_kernel(pr.model.score, table._data(dataset, fit=True)) is None  # wrong statistics
     assert host_kernel(pr.model.score, pr._data(dataset, fit=True)) is not None
     assert isinstance(pr._make_step(pr._data(dataset, fit=True), pr._trainable())[0], HostStep)
-    torch_path = make("pr_reward", mdp, policy_set, gradient="analytic")
+    torch_path = make(mdps, "pr_reward", mdp, policy_set, gradient="analytic")
     assert not isinstance(
         torch_path._make_step(torch_path._data(dataset, fit=True), torch_path._trainable())[0], HostStep
     )
@@ -194,13 +191,13 @@ OPTIONS = [
 
 @pytest.mark.parametrize("kind", KINDS)
 @pytest.mark.parametrize("options", OPTIONS)
-def test_host_fits_equal_the_torch_fits(kind, options, mdp, policy_set, dataset) -> None:
+def test_host_fits_equal_the_torch_fits(kind, options, mdps, mdp, policy_set, dataset) -> None:
     """Same loss curve (every step's loss, seen by a callback), best and final loss, parameters, β,
     step and pair counts as ``gradient="analytic"`` (torch ops, fused Adam), to round-off."""
     runs = []
     for gradient in ("analytic", "auto"):
         kw = {"init_std": 0.3, "seed": 1, "n_steps": 30, "learning_rate": 0.3, "warmup_steps": 8, **options}
-        learner = make(kind, mdp, policy_set, gradient=gradient, **kw)
+        learner = make(mdps, kind, mdp, policy_set, gradient=gradient, **kw)
         losses: list[float] = []
         learner.learn(
             dataset, callback=lambda loc, _g, losses=losses: bool(losses.append(loc["loss_value"])) or True
@@ -223,12 +220,12 @@ def test_host_fits_equal_the_torch_fits(kind, options, mdp, policy_set, dataset)
     assert abs(b.accuracy(dataset) - a.accuracy(dataset)) <= tied.mean() + 1e-12
 
 
-def test_best_loss_selection_keeps_the_best_parameters_seen(mdp, policy_set, dataset) -> None:
+def test_best_loss_selection_keeps_the_best_parameters_seen(mdps, mdp, policy_set, dataset) -> None:
     """With a step too large the loss goes up: the host path restores the parameters of the lowest loss
     seen, as the torch path does, and reports that loss."""
     runs = []
     for gradient in ("analytic", "auto"):
-        learner = make("pr_tabular", mdp, policy_set, gradient=gradient, learning_rate=5.0, n_steps=4, seed=0,
+        learner = make(mdps, "pr_tabular", mdp, policy_set, gradient=gradient, learning_rate=5.0, n_steps=4, seed=0,
                        init_std=0.1)  # fmt: skip
         losses: list[float] = []
         learner.learn(
@@ -242,8 +239,8 @@ def test_best_loss_selection_keeps_the_best_parameters_seen(mdp, policy_set, dat
     np.testing.assert_allclose(runs[1][0].reward_matrix, runs[0][0].reward_matrix, rtol=1e-9, atol=1e-12)
 
 
-def test_the_host_step_refuses_minibatch_rows(mdp, policy_set, dataset) -> None:
-    learner = make("pr_reward", mdp, policy_set)
+def test_the_host_step_refuses_minibatch_rows(mdps, mdp, policy_set, dataset) -> None:
+    learner = make(mdps, "pr_reward", mdp, policy_set)
     step = learner._make_step(learner._data(dataset, fit=True), learner._trainable())[0]
     with pytest.raises(ValueError, match="full batch only"):
         step(torch.arange(3), None)  # type: ignore[arg-type]

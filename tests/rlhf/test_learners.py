@@ -52,25 +52,6 @@ def evaluator(mdp):
     return PolicyEvaluator.from_mdp(mdp)
 
 
-def make(kind: str, mdp, policy_set, **kw) -> PreferenceLearner:
-    kw.setdefault("device", "cpu")
-    if kind == "pr_reward":
-        return PartialReturnLearner(mdp, features="reward", **kw)
-    if kind == "pr_tabular":
-        return PartialReturnLearner(mdp, features="tabular", **kw)
-    if kind == "advantage":
-        return AdvantageLearner(mdp, **kw)
-    if kind == "regret_sf_reward":
-        return RegretLearner(mdp, features="reward", policy_set=policy_set, **kw)
-    if kind == "regret_sf_tabular":
-        return RegretLearner(mdp, features="tabular", policy_set=policy_set, **kw)
-    if kind == "regret_exact_reward":
-        return ExactRegretLearner(mdp, features="reward", **kw)
-    if kind == "regret_exact_tabular":
-        return ExactRegretLearner(mdp, features="tabular", **kw)
-    raise AssertionError(kind)
-
-
 KINDS = [
     "pr_reward",
     "pr_tabular",
@@ -87,8 +68,8 @@ def learned_table(learner: PreferenceLearner) -> np.ndarray:
 
 
 @pytest.mark.parametrize("kind", KINDS)
-def test_probabilities_are_antisymmetric(kind, mdp, policy_set, small_dataset) -> None:
-    learner = make(kind, mdp, policy_set, init_std=1.0, seed=3)
+def test_probabilities_are_antisymmetric(kind, mdps, mdp, policy_set, small_dataset) -> None:
+    learner = mdps.learner(kind, mdp, policy_set, init_std=1.0, seed=3)
     p = learner.predict_proba(small_dataset.first, small_dataset.second)
     q = learner.predict_proba(small_dataset.second, small_dataset.first)
     np.testing.assert_allclose(p + q, 1.0, atol=1e-12)
@@ -99,8 +80,10 @@ def test_probabilities_are_antisymmetric(kind, mdp, policy_set, small_dataset) -
 
 
 @pytest.mark.parametrize("kind", KINDS)
-def test_loss_decreases_and_save_load_round_trip(kind, mdp, policy_set, small_dataset, tmp_path) -> None:
-    learner = make(kind, mdp, policy_set, n_steps=200)
+def test_loss_decreases_and_save_load_round_trip(
+    kind, mdps, mdp, policy_set, small_dataset, tmp_path
+) -> None:
+    learner = mdps.learner(kind, mdp, policy_set, n_steps=200)
     before = learner.loss(small_dataset)
     assert before == pytest.approx(math.log(2), abs=1e-12)  # zero initial parameters: uninformed
     learner.learn(small_dataset)
@@ -369,11 +352,13 @@ def assert_gradients_agree(learner: PreferenceLearner, dataset) -> None:
         {"fit_reward": False, "beta": "fit"},
     ],
 )
-def test_hand_derived_gradient_equals_autograd(kind, options, mdp, policy_set, small_dataset) -> None:
+def test_hand_derived_gradient_equals_autograd(kind, options, mdps, mdp, policy_set, small_dataset) -> None:
     options = dict(options)
     if not kind.startswith("regret_sf"):
         options.pop("temperature", None)
-    assert_gradients_agree(make(kind, mdp, policy_set, init_std=0.3, seed=3, **options), small_dataset)
+    assert_gradients_agree(
+        mdps.learner(kind, mdp, policy_set, init_std=0.3, seed=3, **options), small_dataset
+    )
 
 
 class _SubclassedExactRegret(ExactRegret):
@@ -392,12 +377,12 @@ def test_models_without_hand_derived_gradients_say_so(mdp, small_dataset) -> Non
 
 @pytest.mark.parametrize("kind", ANALYTIC_KINDS)
 @pytest.mark.parametrize("batch_size", [None, 64])
-def test_fast_path_fits_like_autograd_adam(kind, batch_size, mdp, policy_set, small_dataset) -> None:
+def test_fast_path_fits_like_autograd_adam(kind, batch_size, mdps, mdp, policy_set, small_dataset) -> None:
     """The hand-derived gradients stepped by torch.optim.Adam(fused=True) — warm-up, best-loss selection,
     minibatches — fit what autograd + torch.optim.Adam fits."""
     fitted = []
     for gradient in ("autograd", "auto"):
-        learner = make(
+        learner = mdps.learner(
             kind,
             mdp,
             policy_set,
