@@ -354,13 +354,9 @@ class PreferenceLearner(Generic[ScoreT]):
         if (self.optimizer_name == "adam" and self._host is not None) or not isinstance(pairs, PairBatch):
             vjp = analytic_gradient(self.model.score, pairs)
         if vjp is not None:
-            step = analytic_step(
-                model, pairs, vjp, params, host=bool(self._host), settings=self._step_settings()
-            )
-            return step, None
-        assert isinstance(
-            pairs, PairBatch
-        )  # statistics are only built for scores with hand-derived gradients
+            settings = self._step_settings()
+            return analytic_step(model, pairs, vjp, params, host=bool(self._host), settings=settings), None
+        assert isinstance(pairs, PairBatch)  # statistics exist only for hand-derived gradients
         opt, scheduler = make_optimizer(params, self.optimizer_name, self.learning_rate, self.warmup_steps)
         return AutogradStep(model, pairs, params, opt, self.weight_decay), scheduler
 
@@ -379,9 +375,8 @@ class PreferenceLearner(Generic[ScoreT]):
             return self._fit_quasi_newton(pairs, params, steps, cb)
         n = len(pairs)
         full_batch = self.batch_size is None or self.batch_size >= n
-        batches = (
-            None if full_batch else Minibatches(n, int(self.batch_size or n), self.generator, self.device)
-        )
+        size = int(self.batch_size or n)
+        batches = None if full_batch else Minibatches(n, size, self.generator, self.device)
         targets = training_targets(pairs)
         step_fn, scheduler = self._make_step(pairs, params)
         best = BestParameters(params, full_batch and self.select_best, self.device)
